@@ -1,0 +1,22 @@
+"""jaxgrasp: grasp robustness (PCR, PGR) of underactuated compliant hands in JAX."""
+
+from jaxgrasp import _config  # noqa: F401  (float64 and XLA flags first)
+from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
+from jaxgrasp._measures import EXACT_NC_LIMIT, QualityResult, pcr, pgr
+from jaxgrasp._newton import Status
+from jaxgrasp._params import QualityParams
+from jaxgrasp import hands
+
+__all__ = [
+    "EXACT_NC_LIMIT",
+    "Grasp",
+    "QualityParams",
+    "QualityResult",
+    "Status",
+    "contact_frames",
+    "grasp_matrix",
+    "hands",
+    "make_grasp",
+    "pcr",
+    "pgr",
+]

@@ -1,0 +1,347 @@
+"""PCR and PGR: the contact-state search over one batched, jit-compiled Newton solve."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxgrasp import _config  # noqa: F401
+from jaxgrasp._forces import configuration_maps
+from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
+from jaxgrasp._newton import Status, minimize
+from jaxgrasp._params import QualityParams
+from jaxgrasp._states import (
+    ATTACHED, CONVENTIONS, DETACHED, SLIDING, decode_free, h2_configurations, selection_bases,
+)
+
+METHODS = ("exact", "h1", "h2")
+#: above this many contacts the exact PGR (3^nc configurations) needs ``allow_large=True``
+EXACT_NC_LIMIT = 16
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class QualityResult:
+    """Result of :func:`pcr` or :func:`pgr` (leaves carry the grasp's batch axes).
+
+    Attributes:
+      value: PCR or PGR, ``1 / V*`` (0 for an infeasible configuration).
+      states: (nc,) int contact states of the optimum, 1 attached, 2 sliding, 3 detached.
+      lam: (3 nc,) world-frame contact forces at the optimum (zero on detached contacts);
+        ``G lam = -w``.
+      y: (nz,) optimal internal-force coordinates (in the orthonormal basis E).
+      cost: V at the optimum.
+      status: int, a :class:`Status` (0 = converged).
+      n_steps: Newton steps of the returned optimum.
+      decrement: ``delta^2 / (2 V)`` at the optimum, the relative optimality gap estimate.
+      grad_norm: |dV/dy| at the optimum.
+      n_configurations: configurations searched (1 for PCR).
+      n_feasible: of which feasible (rank 6).
+      n_unconverged: feasible configurations whose solve did not converge.
+    """
+
+    value: jax.Array
+    states: jax.Array
+    lam: jax.Array
+    y: jax.Array
+    cost: jax.Array
+    status: jax.Array
+    n_steps: jax.Array
+    decrement: jax.Array
+    grad_norm: jax.Array
+    n_configurations: jax.Array
+    n_feasible: jax.Array
+    n_unconverged: jax.Array
+
+    @property
+    def converged(self) -> jax.Array:
+        """Whether the result is a certified optimum (status CONVERGED)."""
+        return self.status == Status.CONVERGED
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """Everything of a grasp that all its configurations share."""
+
+    G_blocks: jax.Array  # (6, nc, 3)
+    J_blocks: jax.Array  # (nc, 3, nq)
+    Kq: jax.Array
+    KqS: jax.Array
+    w: jax.Array
+    B: jax.Array  # (nc, 3, 3, 3)
+    kc: jax.Array  # (nc, 3, 3)
+    nu: jax.Array  # (nc, 3, 3)
+    mask: jax.Array  # (nc, 3, 3)
+    mu: jax.Array  # (nc,)
+    fmin: jax.Array
+    fmax: jax.Array
+    k: jax.Array
+    normals: jax.Array  # (nc, 3)
+    bad: jax.Array  # bool: non-finite input
+
+
+def _prepare(grasp: Grasp, params: QualityParams, convention: str) -> _Prepared:
+    nc, nq = grasp.nc, grasp.nq
+    G = grasp_matrix(grasp.points, grasp.center)
+    B, kc, nu, mask = selection_bases(
+        grasp.normals, contact_frames(grasp.normals), grasp.contact_stiffness, convention
+    )
+    per = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (nc,))  # noqa: E731
+    leaves = [grasp.points, grasp.normals, grasp.center, grasp.J, grasp.S,
+              grasp.contact_stiffness, grasp.Kq, grasp.Kz, grasp.w]
+    bad = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    return _Prepared(
+        G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
+        KqS=grasp.Kq @ grasp.S, w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
+        mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax), k=per(params.k),
+        normals=grasp.normals, bad=bad,
+    )
+
+
+def _solve(pre: _Prepared, states, params: QualityParams):
+    """Solve the configuration ``states`` (nc,) of a prepared grasp."""
+    nc = states.shape[0]
+    i = jnp.arange(nc)
+    s = states - 1
+    B, kc, nu, mask = pre.B[i, s], pre.kc[i, s], pre.nu[i, s], pre.mask[i, s]
+    f0, E, ycols, feasible = configuration_maps(
+        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, params.rank_rtol
+    )
+    active = states != DETACHED
+    attached = states == ATTACHED
+    res = minimize(
+        f0, E, ycols, nu, active, attached, pre.mu, pre.fmin, pre.fmax, pre.k,
+        rtol=params.newton_rtol, max_steps=params.max_steps,
+    )
+    feasible = feasible & ~pre.bad
+    status = jnp.where(pre.bad, Status.NONFINITE,
+                       jnp.where(feasible, res.status, Status.INFEASIBLE)).astype(jnp.int32)
+    good = feasible & (status == Status.CONVERGED)
+    value = jnp.where(feasible, 1.0 / res.value, 0.0)
+    value = jnp.where(pre.bad, jnp.nan, value)
+    f = (f0 + E @ res.y).reshape(nc, 3)
+    lam = jnp.einsum("ikl,il->ik", B, f).reshape(3 * nc)
+    lam = jnp.where(feasible, lam, 0.0)
+    return dict(
+        value=value, lam=lam, y=res.y, cost=res.value, status=status, n_steps=res.n_steps,
+        decrement=res.decrement / jnp.abs(res.value), grad_norm=res.grad_norm,
+        feasible=feasible, good=good,
+    )
+
+
+def _result(sol, states, n_conf, n_feas, n_unconv) -> QualityResult:
+    status = sol["status"]
+    status = jnp.where((status == Status.CONVERGED) & (n_unconv > 0),
+                       Status.UNCONVERGED_CANDIDATES, status).astype(jnp.int32)
+    return QualityResult(
+        value=sol["value"], states=states, lam=sol["lam"], y=sol["y"], cost=sol["cost"],
+        status=status, n_steps=sol["n_steps"], decrement=sol["decrement"],
+        grad_norm=sol["grad_norm"], n_configurations=n_conf, n_feasible=n_feas,
+        n_unconverged=n_unconv,
+    )
+
+
+def _pcr_one(grasp, params, convention):
+    pre = _prepare(grasp, params, convention)
+    states = jnp.full((grasp.nc,), ATTACHED, jnp.int32)
+    sol = _solve(pre, states, params)
+    one = jnp.int64(1)
+    return _result(sol, states, one, sol["feasible"].astype(jnp.int64),
+                   (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
+
+
+def _search(pre, params, gen, count, chunk):
+    """Best configuration among ``gen(index)``, index in [0, count), in chunks on device."""
+    n_chunks = (count + chunk - 1) // chunk
+    solve_values = jax.vmap(lambda st: _solve(pre, st, params))
+
+    def body(c, carry):
+        best_v, best_i, n_feas, n_bad = carry
+        idx = c * chunk + jnp.arange(chunk, dtype=jnp.int64)
+        valid = idx < count
+        states = jax.vmap(gen)(jnp.where(valid, idx, 0))
+        sol = solve_values(states)
+        v = jnp.where(valid, sol["value"], -jnp.inf)
+        j = jnp.argmax(v)
+        better = v[j] > best_v
+        n_feas = n_feas + jnp.sum(valid & sol["feasible"])
+        n_bad = n_bad + jnp.sum(valid & sol["feasible"] & ~sol["good"])
+        return (jnp.where(better, v[j], best_v), jnp.where(better, idx[j], best_i), n_feas, n_bad)
+
+    init = (jnp.array(-jnp.inf), jnp.int64(0), jnp.int64(0), jnp.int64(0))
+    best_v, best_i, n_feas, n_bad = lax.fori_loop(0, n_chunks, body, init)
+    return best_i, n_feas, n_bad
+
+
+def _h1_free(pre, grasp, params, convention, eta_deg):
+    """Contacts H1 leaves free; the others are fixed sliding (Pozzi et al. 2017, Sec. III-C)."""
+    pcr = _pcr_one(grasp, params, convention)
+    lam = pcr.lam.reshape(grasp.nc, 3)
+    norm = jnp.linalg.norm(lam, axis=-1)
+    cosb = jnp.sum(lam * grasp.normals, -1) / jnp.where(norm > 0, norm, 1.0)
+    beta = jnp.degrees(jnp.arccos(jnp.clip(cosb, -1.0, 1.0)))
+    phi = jnp.degrees(jnp.arctan(pre.mu))
+    sliding = (phi - beta < eta_deg) & (norm > 0)
+    if convention == "syngrasp":  # SynGrasp 2.2 also fixes forces within eta of the normal
+        sliding = sliding | ((beta < eta_deg) & (norm > 0))
+    return ~sliding
+
+
+def _pgr_one(grasp, params, convention, method, h, eta_deg, chunk, table):
+    nc = grasp.nc
+    pre = _prepare(grasp, params, convention)
+    fixed = jnp.full((nc,), SLIDING, jnp.int32)
+    if method == "h2":
+        gen = lambda i: table[i]  # noqa: E731
+        count = jnp.int64(table.shape[0])
+    else:
+        if method == "exact":
+            free = jnp.ones((nc,), bool)
+        else:
+            free = _h1_free(pre, grasp, params, convention, eta_deg)
+        gen = lambda i: decode_free(i, free, fixed)  # noqa: E731
+        count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
+    best_i, n_feas, n_bad = _search(pre, params, gen, count, chunk)
+    states = gen(best_i)
+    sol = _solve(pre, states, params)
+    return _result(sol, states, count, n_feas, n_bad)
+
+
+def _flatten(grasp: Grasp, params: QualityParams):
+    batch = grasp.batch_shape
+    nc = grasp.nc
+    n = int(np.prod(batch)) if batch else 1
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[len(batch):]), grasp)
+    per = lambda x: jnp.broadcast_to(jnp.asarray(x), batch + (nc,)).reshape(n, nc)  # noqa: E731
+    fparams = params.replace(mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax),
+                             k=per(params.k))
+    return flat, fparams, batch
+
+
+def _unflatten(res: QualityResult, batch):
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
+
+
+@functools.partial(jax.jit, static_argnames=("convention",))
+def _pcr_batched(grasp, params, convention):
+    return jax.vmap(lambda g, p: _pcr_one(g, p, convention))(grasp, params)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "method", "h", "eta_deg", "chunk"))
+def _pgr_batched(grasp, params, table, convention, method, h, eta_deg, chunk):
+    return jax.vmap(
+        lambda g, p: _pgr_one(g, p, convention, method, h, eta_deg, chunk, table)
+    )(grasp, params)
+
+
+def _check_common(grasp, params, convention):
+    if not isinstance(grasp, Grasp):
+        raise TypeError(f"grasp: expected a jaxgrasp.Grasp, got {type(grasp).__name__}")
+    if params is None:
+        params = QualityParams()
+    if not isinstance(params, QualityParams):
+        raise TypeError(f"params: expected a jaxgrasp.QualityParams, got {type(params).__name__}")
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    return params
+
+
+def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper"):
+    """Return the Potential Contact Robustness: every contact attached (Eq. (12)).
+
+    ``PCR = 1 / min_y V(-G_K^R w + E y)``, 0 when ``K^(1/2) G^T`` has rank < 6.
+
+    Args:
+      grasp: a Grasp, optionally with leading batch axes.
+      params: QualityParams (default mu 0.8, fmin 1, fmax 30, k 1e-3).
+      convention: "paper" or "syngrasp" (only matters for stiffness that is not isotropic).
+
+    Returns:
+      A :class:`QualityResult` (batched like the grasp).
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(3))
+      >>> r = jaxgrasp.pcr(g)
+      >>> round(float(r.value), 4), int(r.status)
+      (24.7509, 0)
+    """
+    params = _check_common(grasp, params, convention)
+    flat, fparams, batch = _flatten(grasp, params)
+    return _unflatten(_pcr_batched(flat, fparams, convention), batch)
+
+
+def pgr(
+    grasp: Grasp,
+    params: QualityParams | None = None,
+    *,
+    method: str = "exact",
+    h: int = 3,
+    eta_deg: float = 1.0,
+    convention: str = "paper",
+    chunk: int = 1024,
+    allow_large: bool = False,
+):
+    """Return the Potential Grasp Robustness: the best PCR over contact-state configurations.
+
+    Each contact is attached (1), sliding with normal force only (2) or detached (3)
+    (Pozzi et al. 2017, Sec. III-B, Eq. (13)). Configurations are searched on the device in
+    chunks with a running best (ties: the first in MATLAB ``permn`` / ``nchoosek`` order).
+
+    Args:
+      grasp: a Grasp, optionally batched.
+      params: QualityParams.
+      method: "exact" (all 3^nc), "h1" (contacts whose PCR force is within ``eta_deg`` of the
+        friction-cone boundary are fixed sliding, the others run over all 3 states) or "h2"
+        (h attached contacts, the others detached: C(nc, h) configurations).
+      h: attached contacts of H2.
+      eta_deg: angular margin of H1, degrees.
+      convention: "paper" (sliding force along the true normal, H1 rule of the paper) or
+        "syngrasp" (SynGrasp 2.2: world-z sliding force; H1 also fixes forces within
+        ``eta_deg`` of the normal).
+      chunk: configurations solved per vmapped batch.
+      allow_large: permit exact enumeration above ``EXACT_NC_LIMIT`` contacts.
+
+    Returns:
+      A :class:`QualityResult` of the best configuration.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.pgr(g, convention="syngrasp")
+      >>> round(float(r.value), 4), r.states.tolist()
+      (31.1311, [1, 1, 3, 1])
+    """
+    params = _check_common(grasp, params, convention)
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    nc = grasp.nc
+    if method == "h2":
+        if int(h) != h or not 1 <= h <= nc:
+            raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h!r}")
+        table = jnp.asarray(h2_configurations(nc, int(h)))
+    else:
+        table = jnp.zeros((1, nc), jnp.int32)
+        if method == "exact" and nc > EXACT_NC_LIMIT and not allow_large:
+            raise ValueError(
+                f"method='exact' with nc={nc} contacts means 3^{nc} = {3**nc:.3g} "
+                f"configurations; above nc={EXACT_NC_LIMIT} pass allow_large=True, or use "
+                "method='h1' or 'h2'"
+            )
+    if not eta_deg > 0:
+        raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    flat, fparams, batch = _flatten(grasp, params)
+    res = _pgr_batched(flat, fparams, table, convention, method,
+                       int(h) if method == "h2" else 0, float(eta_deg), int(chunk))
+    return _unflatten(res, batch)

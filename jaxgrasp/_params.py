@@ -1,0 +1,55 @@
+"""Parameters of the quality measures."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxgrasp import _config  # noqa: F401
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class QualityParams:
+    """Friction, force limits and barrier margin of PCR / PGR (immutable pytree).
+
+    ``mu``, ``fmin``, ``fmax`` and ``k`` are leaves: scalars, or (nc,) arrays for per-contact
+    values (with optional leading batch axes matching the grasp's). The tolerances are static.
+
+    Attributes:
+      mu: friction coefficient (> 0). The friction constraint is ``alpha |lam| - lam_n < 0``
+        with ``alpha = 1 / sqrt(1 + mu^2)`` (Pozzi et al. 2017, Eq. (9)).
+      fmin: minimum normal force (>= 0), constraint ``fmin - lam_n < 0``.
+      fmax: maximum force magnitude (> fmin), constraint ``|lam| - fmax < 0``.
+      k: barrier margin (> 0): each constraint value sigma costs ``1 / (2 sigma^2)`` for
+        ``sigma < -k`` and the C2 quadratic continuation ``a sigma^2 + b sigma + c`` beyond
+        (Eq. (10), ``a = 3 / (2 k^4)``, ``b = 4 / k^3``, ``c = 3 / k^2``).
+      rank_rtol: relative tolerance for rank decisions (rank 6 of ``K^(1/2) G^T`` and the
+        columns of the internal-force basis E), relative to the largest singular value.
+      newton_rtol: convergence when the Newton decrement satisfies
+        ``delta^2 / 2 <= newton_rtol * V``.
+      max_steps: Newton step bound.
+    """
+
+    mu: jax.Array = 0.8
+    fmin: jax.Array = 1.0
+    fmax: jax.Array = 30.0
+    k: jax.Array = 1e-3
+    rank_rtol: float = dataclasses.field(default=1e-9, metadata=dict(static=True))
+    newton_rtol: float = dataclasses.field(default=1e-13, metadata=dict(static=True))
+    max_steps: int = dataclasses.field(default=100, metadata=dict(static=True))
+
+    def __post_init__(self):
+        for name in ("mu", "fmin", "fmax", "k"):
+            v = getattr(self, name)
+            if not isinstance(v, jax.core.Tracer):
+                arr = jnp.asarray(v)
+                if arr.dtype in (jnp.float32, jnp.float16, jnp.bfloat16):
+                    raise TypeError(f"{name}: got dtype {arr.dtype}; jaxgrasp needs float64")
+                object.__setattr__(self, name, arr.astype(jnp.float64))
+
+    def replace(self, **changes) -> "QualityParams":
+        """A copy with some fields replaced."""
+        return dataclasses.replace(self, **changes)

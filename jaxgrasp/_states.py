@@ -1,0 +1,102 @@
+"""Contact-state configurations as fixed-shape arrays.
+
+Each contact is attached (1: the whole force, three components), sliding (2: the normal
+force only) or detached (3: no force). A configuration is an (nc,) integer array of states;
+the force components each state transmits are given by a selection basis per contact, so
+every configuration of a grasp has the same array shapes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ATTACHED, SLIDING, DETACHED = 1, 2, 3
+CONVENTIONS = ("paper", "syngrasp")
+
+
+def selection_bases(normals, frames, stiffness, convention: str):
+    """Per contact and state: force basis, stiffness and normal in that basis.
+
+    The reduced force of contact i in state s is ``f_i`` (3,), its world force
+    ``B[i, s] @ f_i`` and its normal component ``nu[i, s] @ f_i``; unused components have a
+    zero column in ``B`` and ``mask`` False.
+
+    ``convention="paper"``: attached keeps the contact-frame components ``(n, t, o)`` with
+    stiffness ``(k_n, k_t, k_t')``; sliding keeps the component along the true normal n.
+    ``convention="syngrasp"`` (SynGrasp 2.2): attached keeps the world components (x, y, z)
+    with stiffness ``(k_t, k_t', k_n)`` along the world axes; sliding keeps the world z
+    component, which the cost then reads as the normal force.
+
+    Args:
+      normals: (nc, 3) unit normals. frames: (nc, 3, 3) contact frames [n, t, o].
+      stiffness: (nc, 3) contact stiffness (tangential, tangential, normal).
+      convention: "paper" or "syngrasp".
+
+    Returns:
+      B: (nc, 3, 3, 3) [contact, state-1, world axis, component]; k: (nc, 3, 3) stiffness of
+      each component; nu: (nc, 3, 3) normal direction in component coordinates;
+      mask: (nc, 3, 3) bool, component used.
+    """
+    nc = normals.shape[0]
+    kt, ko, kn = stiffness[:, 0], stiffness[:, 1], stiffness[:, 2]
+    zeros3 = jnp.zeros((nc, 3, 3))
+    e0 = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), (nc, 3))
+    if convention == "paper":
+        B_att = frames
+        k_att = jnp.stack([kn, kt, ko], -1)
+        nu_att = e0
+        B_sl = frames * jnp.array([1.0, 0.0, 0.0])
+    elif convention == "syngrasp":
+        B_att = jnp.broadcast_to(jnp.eye(3), (nc, 3, 3))
+        k_att = jnp.stack([kt, ko, kn], -1)
+        nu_att = normals
+        B_sl = jnp.broadcast_to(jnp.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]), (nc, 3, 3))
+    else:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    k_sl = jnp.stack([kn, jnp.zeros(nc), jnp.zeros(nc)], -1)
+    B = jnp.stack([B_att, B_sl, zeros3], 1)
+    k = jnp.stack([k_att, k_sl, jnp.zeros((nc, 3))], 1)
+    nu = jnp.stack([nu_att, e0, jnp.zeros((nc, 3))], 1)
+    mask = jnp.array([[True, True, True], [True, False, False], [False, False, False]])
+    mask = jnp.broadcast_to(mask, (nc, 3, 3))
+    return B, k, nu, mask
+
+
+def decode_free(index, free, fixed_states):
+    """Return the states (nc,) of candidate ``index`` among 3^m configurations.
+
+    The m contacts with ``free`` True run over {1, 2, 3} in lexicographic order, the first free
+    contact the most significant digit (MATLAB ``permn([1 2 3], m)`` order); the others keep
+    ``fixed_states``. With every contact free this enumerates all 3^nc configurations.
+
+    Args:
+      index: integer scalar in [0, 3^m).
+      free: (nc,) bool. fixed_states: (nc,) int.
+    """
+    free = free.astype(jnp.int64)
+    m = jnp.sum(free)
+    rank = jnp.cumsum(free) - 1
+    power = jnp.where(free > 0, 3 ** jnp.clip(m - 1 - rank, 0, None), 1)
+    digit = (index // power) % 3
+    return jnp.where(free > 0, digit + 1, fixed_states).astype(jnp.int32)
+
+
+def exact_count(nc: int) -> int:
+    """Number of configurations of the exact PGR, 3^nc."""
+    return 3**nc
+
+
+def h2_configurations(nc: int, h: int) -> np.ndarray:
+    """(C(nc, h), nc) configurations with h attached contacts and the rest detached.
+
+    Subsets in lexicographic order (MATLAB ``nchoosek`` order), as SynGrasp's H2.
+    """
+    rows = np.full((math.comb(nc, h), nc), DETACHED, dtype=np.int32)
+    for r, subset in enumerate(itertools.combinations(range(nc), h)):
+        rows[r, list(subset)] = ATTACHED
+    return rows
