@@ -2,7 +2,14 @@
 
 from jaxgrasp import _config  # noqa: F401  (float64 and XLA flags first)
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
-from jaxgrasp._measures import EXACT_NC_LIMIT, QualityResult, pcr, pgr
+from jaxgrasp._measures import (
+    EXACT_NC_LIMIT,
+    QualityResult,
+    configuration_quality,
+    internal_force_basis,
+    pcr,
+    pgr,
+)
 from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
 from jaxgrasp import hands
@@ -13,9 +20,11 @@ __all__ = [
     "QualityParams",
     "QualityResult",
     "Status",
+    "configuration_quality",
     "contact_frames",
     "grasp_matrix",
     "hands",
+    "internal_force_basis",
     "make_grasp",
     "pcr",
     "pgr",

@@ -14,7 +14,7 @@ from jax import lax
 from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._forces import configuration_maps
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._newton import Status, minimize
+from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._states import (
     ATTACHED, CONVENTIONS, DETACHED, SLIDING, decode_free, h2_configurations, selection_bases,
@@ -43,7 +43,9 @@ class QualityResult:
       grad_norm: |dV/dy| at the optimum.
       n_configurations: configurations searched (1 for PCR).
       n_feasible: of which feasible (rank 6).
-      n_unconverged: feasible configurations whose solve did not converge.
+      n_unconverged: feasible configurations whose solve did not converge. The PGR keeps
+        status CONVERGED only if none of them could reach the best value (see
+        ``GAP_SAFETY``); otherwise it is UNCONVERGED_CANDIDATES.
     """
 
     value: jax.Array
@@ -105,28 +107,29 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str) -> _Prepared:
     )
 
 
-def _solve(pre: _Prepared, states, params: QualityParams):
-    """Solve the configuration ``states`` (nc,) of a prepared grasp."""
+def _setup(pre: _Prepared, states, rank_rtol: float):
+    """The Newton problem of configuration ``states`` (nc,) of a prepared grasp."""
     nc = states.shape[0]
     i = jnp.arange(nc)
     s = states - 1
     B, kc, nu, mask = pre.B[i, s], pre.kc[i, s], pre.nu[i, s], pre.mask[i, s]
     f0, E, ycols, feasible = configuration_maps(
-        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, params.rank_rtol
+        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, rank_rtol
     )
-    active = states != DETACHED
-    attached = states == ATTACHED
-    res = minimize(
-        f0, E, ycols, nu, active, attached, pre.mu, pre.fmin, pre.fmax, pre.k,
-        rtol=params.newton_rtol, max_steps=params.max_steps,
-    )
-    feasible = feasible & ~pre.bad
+    pb = Problem(f0=f0, E=E, ycols=ycols, nu=nu, active=states != DETACHED,
+                 attached=states == ATTACHED, mu=pre.mu, fmin=pre.fmin, fmax=pre.fmax, k=pre.k)
+    return pb, B, feasible & ~pre.bad
+
+
+def _finalize(pre: _Prepared, pb: Problem, B, feasible, res):
+    """Value, forces and status of a solved configuration (unbatched)."""
+    nc = B.shape[0]
     status = jnp.where(pre.bad, Status.NONFINITE,
                        jnp.where(feasible, res.status, Status.INFEASIBLE)).astype(jnp.int32)
     good = feasible & (status == Status.CONVERGED)
     value = jnp.where(feasible, 1.0 / res.value, 0.0)
     value = jnp.where(pre.bad, jnp.nan, value)
-    f = (f0 + E @ res.y).reshape(nc, 3)
+    f = (pb.f0 + pb.E @ res.y).reshape(nc, 3)
     lam = jnp.einsum("ikl,il->ik", B, f).reshape(3 * nc)
     lam = jnp.where(feasible, lam, 0.0)
     return dict(
@@ -136,9 +139,25 @@ def _solve(pre: _Prepared, states, params: QualityParams):
     )
 
 
-def _result(sol, states, n_conf, n_feas, n_unconv) -> QualityResult:
+def _solve(pre: _Prepared, states, params: QualityParams):
+    """Solve one configuration ``states`` (nc,) of a prepared grasp."""
+    pb, B, feasible = _setup(pre, states, params.rank_rtol)
+    res = minimize(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
+    return _finalize(pre, pb, B, feasible, res)
+
+
+def _solve_many(pre: _Prepared, states, params: QualityParams):
+    """Solve a batch of configurations (n, nc) of one prepared grasp, stragglers compacted."""
+    pb, B, feasible = jax.vmap(lambda st: _setup(pre, st, params.rank_rtol))(states)
+    res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
+    return jax.vmap(lambda p, b, f, r: _finalize(pre, p, b, f, r))(pb, B, feasible, res)
+
+
+def _result(sol, states, n_conf, n_feas, n_unconv, in_doubt=None) -> QualityResult:
     status = sol["status"]
-    status = jnp.where((status == Status.CONVERGED) & (n_unconv > 0),
+    if in_doubt is None:
+        in_doubt = n_unconv > 0
+    status = jnp.where((status == Status.CONVERGED) & in_doubt,
                        Status.UNCONVERGED_CANDIDATES, status).astype(jnp.int32)
     return QualityResult(
         value=sol["value"], states=states, lam=sol["lam"], y=sol["y"], cost=sol["cost"],
@@ -157,27 +176,46 @@ def _pcr_one(grasp, params, convention):
                    (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
 
 
+#: an unconverged candidate is taken as possibly better than the best when its value, raised
+#: by this many times its relative decrement (the Newton estimate of its optimality gap),
+#: reaches the best value
+GAP_SAFETY = 10.0
+
+
+def _upper_estimate(sol):
+    """Value a candidate could still reach: ``value / (1 - GAP_SAFETY * decrement)``."""
+    room = 1.0 - GAP_SAFETY * sol["decrement"]
+    ok = (room > 0) & jnp.isfinite(room)
+    return jnp.where(ok, sol["value"] / jnp.where(ok, room, 1.0), jnp.inf)
+
+
 def _search(pre, params, gen, count, chunk):
-    """Best configuration among ``gen(index)``, index in [0, count), in chunks on device."""
+    """Best configuration among ``gen(index)``, index in [0, count), in chunks on device.
+
+    Returns the best index, the number of feasible candidates, the number of feasible
+    candidates whose solve did not converge, and the largest value those could still reach.
+    """
     n_chunks = (count + chunk - 1) // chunk
-    solve_values = jax.vmap(lambda st: _solve(pre, st, params))
 
     def body(c, carry):
-        best_v, best_i, n_feas, n_bad = carry
+        best_v, best_i, n_feas, n_bad, bad_ub = carry
         idx = c * chunk + jnp.arange(chunk, dtype=jnp.int64)
         valid = idx < count
         states = jax.vmap(gen)(jnp.where(valid, idx, 0))
-        sol = solve_values(states)
+        sol = _solve_many(pre, states, params)
         v = jnp.where(valid, sol["value"], -jnp.inf)
         j = jnp.argmax(v)
         better = v[j] > best_v
+        unconv = valid & sol["feasible"] & ~sol["good"]
         n_feas = n_feas + jnp.sum(valid & sol["feasible"])
-        n_bad = n_bad + jnp.sum(valid & sol["feasible"] & ~sol["good"])
-        return (jnp.where(better, v[j], best_v), jnp.where(better, idx[j], best_i), n_feas, n_bad)
+        n_bad = n_bad + jnp.sum(unconv)
+        bad_ub = jnp.maximum(bad_ub, jnp.max(jnp.where(unconv, _upper_estimate(sol), -jnp.inf)))
+        return (jnp.where(better, v[j], best_v), jnp.where(better, idx[j], best_i), n_feas,
+                n_bad, bad_ub)
 
-    init = (jnp.array(-jnp.inf), jnp.int64(0), jnp.int64(0), jnp.int64(0))
-    best_v, best_i, n_feas, n_bad = lax.fori_loop(0, n_chunks, body, init)
-    return best_i, n_feas, n_bad
+    init = (jnp.array(-jnp.inf), jnp.int64(0), jnp.int64(0), jnp.int64(0), jnp.array(-jnp.inf))
+    best_v, best_i, n_feas, n_bad, bad_ub = lax.fori_loop(0, n_chunks, body, init)
+    return best_i, n_feas, n_bad, bad_ub >= best_v
 
 
 def _h1_free(pre, grasp, params, convention, eta_deg):
@@ -208,10 +246,10 @@ def _pgr_one(grasp, params, convention, method, h, eta_deg, chunk, table):
             free = _h1_free(pre, grasp, params, convention, eta_deg)
         gen = lambda i: decode_free(i, free, fixed)  # noqa: E731
         count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
-    best_i, n_feas, n_bad = _search(pre, params, gen, count, chunk)
+    best_i, n_feas, n_bad, in_doubt = _search(pre, params, gen, count, chunk)
     states = gen(best_i)
     sol = _solve(pre, states, params)
-    return _result(sol, states, count, n_feas, n_bad)
+    return _result(sol, states, count, n_feas, n_bad, in_doubt)
 
 
 def _flatten(grasp: Grasp, params: QualityParams):
@@ -250,7 +288,24 @@ def _check_common(grasp, params, convention):
         raise TypeError(f"params: expected a jaxgrasp.QualityParams, got {type(params).__name__}")
     if convention not in CONVENTIONS:
         raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    _check_param_values(params)
     return params
+
+
+def _check_param_values(params: QualityParams):
+    """Refuse impossible parameters (only where the values are concrete, not traced)."""
+    leaves = (params.mu, params.fmin, params.fmax, params.k)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    mu, fmin, fmax, k = (np.asarray(x) for x in leaves)
+    if not np.all(mu > 0):
+        raise ValueError(f"params.mu: expected a friction coefficient > 0, got {mu}")
+    if not np.all(fmin >= 0):
+        raise ValueError(f"params.fmin: expected a minimum normal force >= 0, got {fmin}")
+    if not np.all(fmax > fmin):
+        raise ValueError(f"params.fmax: expected fmax > fmin, got fmax={fmax}, fmin={fmin}")
+    if not np.all(k > 0):
+        raise ValueError(f"params.k: expected a barrier margin > 0, got {k}")
 
 
 def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper"):
@@ -345,3 +400,90 @@ def pgr(
     res = _pgr_batched(flat, fparams, table, convention, method,
                        int(h) if method == "h2" else 0, float(eta_deg), int(chunk))
     return _unflatten(res, batch)
+
+
+def _check_states(states, grasp: Grasp):
+    st = np.asarray(states)
+    shape = grasp.batch_shape + (grasp.nc,)
+    if st.shape not in (shape, (grasp.nc,)):
+        raise ValueError(f"states: expected shape {shape} (or ({grasp.nc},)), got {st.shape}")
+    if not np.all(np.isin(st, (ATTACHED, SLIDING, DETACHED))):
+        raise ValueError("states: every entry must be 1 (attached), 2 (sliding) or 3 (detached)")
+    return jnp.broadcast_to(jnp.asarray(st, jnp.int32), shape)
+
+
+@functools.partial(jax.jit, static_argnames=("convention",))
+def _configuration_batched(grasp, params, states, convention):
+    def one(g, p, st):
+        pre = _prepare(g, p, convention)
+        sol = _solve(pre, st, p)
+        return _result(sol, st, jnp.int64(1), sol["feasible"].astype(jnp.int64),
+                       (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
+
+    return jax.vmap(one)(grasp, params, states)
+
+
+def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
+                          convention: str = "paper") -> QualityResult:
+    """Return the quality ``1 / min_y V`` of one contact-state configuration.
+
+    Args:
+      grasp: a Grasp, optionally batched.
+      states: (nc,) or (..., nc) ints, 1 attached, 2 sliding, 3 detached.
+      params: QualityParams.
+      convention: "paper" or "syngrasp".
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.configuration_quality(g, [1, 1, 3, 1], convention="syngrasp")
+      >>> round(float(r.value), 4)
+      31.1311
+    """
+    params = _check_common(grasp, params, convention)
+    states = _check_states(states, grasp)
+    flat, fparams, batch = _flatten(grasp, params)
+    n = flat.points.shape[0]
+    res = _configuration_batched(flat, fparams, states.reshape(n, grasp.nc), convention)
+    return _unflatten(res, batch)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "rank_rtol"))
+def _basis_one(grasp, states, convention, rank_rtol):
+    pre = _prepare(grasp, QualityParams(), convention)
+    i = jnp.arange(grasp.nc)
+    s = states - 1
+    return configuration_maps(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w,
+                              pre.B[i, s], pre.kc[i, s], pre.mask[i, s], rank_rtol)
+
+
+def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
+                         rank_rtol: float = QualityParams.rank_rtol):
+    """Return the controllable internal forces of one configuration of one grasp.
+
+    Args:
+      grasp: an unbatched Grasp. states: (nc,) contact states.
+      convention: "paper" or "syngrasp". rank_rtol: relative rank tolerance.
+
+    Returns:
+      ``(f0, E, rank, feasible)``: the particular reduced force (3 nc,) ``-G_K^R w``, the
+      orthonormal basis E (3 nc, rank) in reduced coordinates (per contact the components
+      of its selection basis), its rank, and whether ``K^(1/2) G^T`` has rank 6.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(5))
+      >>> f0, E, rank, feasible = jaxgrasp.internal_force_basis(
+      ...     g, [3, 3, 1, 1, 2], convention="syngrasp")
+      >>> rank, feasible
+      (1, True)
+    """
+    _check_common(grasp, QualityParams(), convention)
+    if grasp.batch_shape:
+        raise ValueError(f"grasp: expected an unbatched grasp, got batch shape {grasp.batch_shape}")
+    states = _check_states(states, grasp)
+    f0, E, ycols, feasible = _basis_one(grasp, states, convention, float(rank_rtol))
+    cols = np.asarray(ycols)
+    return f0, E[:, cols], int(cols.sum()), bool(feasible)

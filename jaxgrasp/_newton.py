@@ -52,6 +52,31 @@ class NewtonResult:
     grad_norm: jax.Array  # |grad V(y)|
 
 
+def spd_solve(H, g, rel_shift=1e-13):
+    """Solve ``(H + rho I) x = g`` for a symmetric PSD H by an unrolled Cholesky.
+
+    ``rho = rel_shift * max(diag H)`` keeps the factorisation finite when H is singular to
+    working precision (directions whose curvature float64 cannot resolve); pure array ops, so
+    it vectorises under vmap without LAPACK calls.
+    """
+    n = H.shape[-1]
+    rho = rel_shift * jnp.max(jnp.diag(H)) + 1e-300
+    A = H + rho * jnp.eye(n, dtype=H.dtype)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j] - sum(L[j][p] * L[j][p] for p in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, rho))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][p] * L[j][p] for p in range(j))) / L[j][j]
+    z = [None] * n
+    for i in range(n):
+        z[i] = (g[i] - sum(L[i][p] * z[p] for p in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (z[i] - sum(L[p][i] * x[p] for p in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x) if n else jnp.zeros_like(g)
+
+
 def _model(f0, E, nu, active, attached, mu, fmin, fmax, k):
     nc = nu.shape[0]
     n_act = jnp.maximum(jnp.sum(active), 1).astype(f0.dtype)
@@ -80,59 +105,129 @@ def start_point(f0, E, ycols, nu, active, fmin, fmax):
     AtA = a.T @ a
     reg = 1e-9 * (jnp.trace(AtA) + 1e-300) / a.shape[1]
     AtA = AtA + jnp.diag(jnp.where(ycols, reg, 1.0))
-    return jnp.linalg.solve(AtA, a.T @ b) * ycols
+    return spd_solve(AtA, a.T @ b) * ycols
 
 
-def minimize(f0, E, ycols, nu, active, attached, mu, fmin, fmax, k, *, rtol, max_steps):
-    """Minimise ``V(f0 + E y)`` over y (unbatched; vmap it).
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """One minimisation ``min_y V(f0 + E y)`` (leaves may be batched)."""
 
-    Args:
-      f0: (3 nc,) particular reduced force. E: (3 nc, nz) basis, zero unused columns.
-      ycols: (nz,) bool used columns. nu: (nc, 3) normal in reduced coordinates.
-      active, attached: (nc,) bool. mu, fmin, fmax, k: scalars or (nc,).
-      rtol: relative decrement tolerance. max_steps: step bound.
+    f0: jax.Array  # (3 nc,) particular reduced force
+    E: jax.Array  # (3 nc, nz) basis, zero unused columns
+    ycols: jax.Array  # (nz,) bool used columns
+    nu: jax.Array  # (nc, 3) normal in reduced coordinates
+    active: jax.Array  # (nc,) bool, not detached
+    attached: jax.Array  # (nc,) bool
+    mu: jax.Array  # (nc,)
+    fmin: jax.Array
+    fmax: jax.Array
+    k: jax.Array
 
-    Returns:
-      A :class:`NewtonResult`.
-    """
-    value, full = _model(f0, E, nu, active, attached, mu, fmin, fmax, k)
-    fix = jnp.diag(jnp.where(ycols, 0.0, 1.0))
-    ts = 0.5 ** jnp.arange(_N_TRIALS, dtype=f0.dtype)
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _State:
+    y: jax.Array
+    V: jax.Array
+    g: jax.Array
+    dy: jax.Array
+    dec2: jax.Array
+    step: jax.Array
+    status: jax.Array
+
+
+def _functions(pb: Problem, rtol):
+    value, full = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
+                         pb.k)
+    fix = jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
 
     def direction(g, H):
-        Hr = H + fix
-        dy = -jnp.linalg.solve(Hr, g) * ycols
+        dy = -spd_solve(H + fix, g) * pb.ycols
         return dy, -jnp.dot(g, dy)
 
     def status_of(V, g, dec2):
         finite = jnp.isfinite(V) & jnp.all(jnp.isfinite(g)) & jnp.isfinite(dec2)
         done = 0.5 * dec2 <= rtol * jnp.abs(V)
-        return jnp.where(~finite, Status.NONFINITE, jnp.where(done, Status.CONVERGED, _RUNNING))
+        st = jnp.where(~finite, Status.NONFINITE, jnp.where(done, Status.CONVERGED, _RUNNING))
+        return st.astype(jnp.int32)
 
-    y = start_point(f0, E, ycols, nu, active, fmin, fmax)
+    return value, full, direction, status_of
+
+
+def init_state(pb: Problem, rtol) -> _State:
+    """Newton state at the start point (unbatched)."""
+    _, full, direction, status_of = _functions(pb, rtol)
+    y = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
-    init = (y, V, g, dy, dec2, jnp.int32(0), status_of(V, g, dec2).astype(jnp.int32))
+    return _State(y, V, g, dy, dec2, jnp.int32(0), status_of(V, g, dec2))
 
-    def cond(state):
-        return (state[-1] == _RUNNING) & (state[-2] < max_steps)
 
-    def body(state):
-        y, V, g, dy, dec2, step, _ = state
-        trial = jax.vmap(lambda t: value(y + t * dy))(ts)
-        ok = trial <= V - _ARMIJO * ts * dec2
+def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
+    """Continue the Newton iteration until it stops or ``state.step == max_steps``."""
+    value, full, direction, status_of = _functions(pb, rtol)
+    ts = 0.5 ** jnp.arange(_N_TRIALS, dtype=pb.f0.dtype)
+
+    def cond(st: _State):
+        return (st.status == _RUNNING) & (st.step < max_steps)
+
+    def body(st: _State):
+        trial = jax.vmap(lambda t: value(st.y + t * st.dy))(ts)
+        ok = trial <= st.V - _ARMIJO * ts * st.dec2
         found = jnp.any(ok)
         t = ts[jnp.argmax(ok)]
-        y_new = jnp.where(found, y + t * dy, y)
-        V1, g1, H1 = full(y_new)
-        dy1, dec2_1 = direction(g1, H1)
-        st = status_of(V1, g1, dec2_1)
-        st = jnp.where((st == _RUNNING) & ~found, Status.STALLED, st)
-        return (y_new, V1, g1, dy1, dec2_1, step + 1, st.astype(jnp.int32))
+        y = jnp.where(found, st.y + t * st.dy, st.y)
+        V, g, H = full(y)
+        dy, dec2 = direction(g, H)
+        status = status_of(V, g, dec2)
+        status = jnp.where((status == _RUNNING) & ~found, Status.STALLED, status)
+        return _State(y, V, g, dy, dec2, st.step + 1, status.astype(jnp.int32))
 
-    y, V, g, dy, dec2, step, st = lax.while_loop(cond, body, init)
-    st = jnp.where(st == _RUNNING, Status.MAX_STEPS, st).astype(jnp.int32)
+    return lax.while_loop(cond, body, state)
+
+
+def finish(state: _State) -> NewtonResult:
+    """The result of a stopped iteration (still running means MAX_STEPS)."""
+    st = jnp.where(state.status == _RUNNING, Status.MAX_STEPS, state.status).astype(jnp.int32)
     return NewtonResult(
-        y=y, value=V, status=st, n_steps=step, decrement=0.5 * dec2,
-        grad_norm=jnp.linalg.norm(g),
+        y=state.y, value=state.V, status=st, n_steps=state.step, decrement=0.5 * state.dec2,
+        grad_norm=jnp.linalg.norm(state.g, axis=-1),
     )
+
+
+def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
+    """Minimise ``V(f0 + E y)`` over y for one problem (unbatched; vmap it)."""
+    return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
+
+
+def minimize_batch(pb: Problem, *, rtol, max_steps, first_steps=12, straggler_batch=None):
+    """Minimise a batch of problems (leading axis), compacting the slow ones.
+
+    A vmapped while loop runs until its slowest member stops. Here every problem first gets
+    ``first_steps`` steps together; the few still running are then gathered
+    ``straggler_batch`` at a time and continued to ``max_steps`` (the result is the same as
+    running each problem alone, only the schedule differs).
+    """
+    n = pb.f0.shape[0]
+    R = straggler_batch or max(1, n // 8)
+    R = min(R, n)
+    states = jax.vmap(lambda p: init_state(p, rtol))(pb)
+    first = min(first_steps, max_steps)
+    states = jax.vmap(lambda p, s: run(p, s, rtol, first))(pb, states)
+
+    def pending(st):
+        return (st.status == _RUNNING) & (st.step < max_steps)
+
+    def cond(st):
+        return jnp.any(pending(st))
+
+    def body(st):
+        order = jnp.argsort(~pending(st), stable=True)[:R]
+        sub_pb = jax.tree_util.tree_map(lambda x: x[order], pb)
+        sub_st = jax.tree_util.tree_map(lambda x: x[order], st)
+        sub_st = jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(sub_pb, sub_st)
+        return jax.tree_util.tree_map(lambda x, u: x.at[order].set(u), st, sub_st)
+
+    states = lax.while_loop(cond, body, states)
+    return finish(states)

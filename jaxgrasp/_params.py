@@ -38,7 +38,7 @@ class QualityParams:
     fmax: jax.Array = 30.0
     k: jax.Array = 1e-3
     rank_rtol: float = dataclasses.field(default=1e-9, metadata=dict(static=True))
-    newton_rtol: float = dataclasses.field(default=1e-13, metadata=dict(static=True))
+    newton_rtol: float = dataclasses.field(default=1e-12, metadata=dict(static=True))
     max_steps: int = dataclasses.field(default=100, metadata=dict(static=True))
 
     def __post_init__(self):

@@ -1,0 +1,52 @@
+"""Shared fixtures: float64 on (jaxgrasp enables it at import), reference data, grasps."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import jaxgrasp  # noqa: F401  (float64 and the XLA flags)
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+REFERENCE = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+
+
+def _load(name):
+    path = REFERENCE / name
+    if not path.exists():
+        pytest.fail(f"reference data missing: {path} (the tests need ../shared/reference/)")
+    return json.loads(path.read_text())
+
+
+@pytest.fixture(scope="session")
+def syngrasp_values():
+    return _load("syngrasp_values.json")
+
+
+@pytest.fixture(scope="session")
+def grasp15_ref():
+    return _load("paradigmatic_grasp15.json")
+
+
+@pytest.fixture(scope="session")
+def hand():
+    return jaxgrasp.hands.paradigmatic()
+
+
+@pytest.fixture(scope="session")
+def ref_grasps(hand):
+    return {nc: hand.grasp(jaxgrasp.hands.reference_contacts(nc)) for nc in (3, 4, 5, 6)}
+
+
+def as_numpy(grasp):
+    return dict(
+        points=np.asarray(grasp.points), normals=np.asarray(grasp.normals),
+        center=np.asarray(grasp.center), J=np.asarray(grasp.J), S=np.asarray(grasp.S),
+        stiffness=np.asarray(grasp.contact_stiffness), Kq=np.asarray(grasp.Kq),
+        Kz=np.asarray(grasp.Kz), w=np.asarray(grasp.w),
+    )

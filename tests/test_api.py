@@ -1,0 +1,101 @@
+"""The public surface and the errors bad input gets."""
+
+import numpy as np
+import pytest
+
+import jaxgrasp
+from jaxgrasp import hands
+
+PUBLIC = [
+    "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "Status",
+    "configuration_quality", "contact_frames", "grasp_matrix", "hands",
+    "internal_force_basis", "make_grasp", "pcr", "pgr",
+]
+
+
+def test_public_surface():
+    assert sorted(jaxgrasp.__all__) == sorted(PUBLIC)
+    for name in PUBLIC:
+        assert hasattr(jaxgrasp, name)
+
+
+def test_grasp_is_immutable(ref_grasps):
+    g = ref_grasps[3]
+    with pytest.raises(AttributeError):
+        g.points = g.points
+    g2 = g.replace(w=np.ones(6))
+    assert float(g.w.sum()) == 0.0 and float(g2.w.sum()) == 6.0
+
+
+def _args(nc=3, nq=9, nz=2):
+    rng = np.random.default_rng(0)
+    return rng.normal(size=(nc, 3)), np.tile([0, 0, 1.0], (nc, 1)), rng.normal(size=(3 * nc, nq)), \
+        rng.normal(size=(nq, nz))
+
+
+@pytest.mark.parametrize(
+    "mutate,match",
+    [
+        (lambda a: (a[0][:, :2],) + a[1:], "points"),
+        (lambda a: (a[0], a[1][:2]) + a[2:], "normals"),
+        (lambda a: a[:2] + (a[2][:5],) + a[3:], "J"),
+        (lambda a: a[:3] + (a[3][:4],), "S"),
+    ],
+)
+def test_make_grasp_shape_errors(mutate, match):
+    with pytest.raises(ValueError, match=match):
+        jaxgrasp.make_grasp(*mutate(_args()))
+
+
+def test_make_grasp_refuses_float32():
+    p, n, J, S = _args()
+    with pytest.raises(TypeError, match="float64"):
+        jaxgrasp.make_grasp(p.astype(np.float32), n, J, S)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(method="bogus"), "method"),
+        (dict(convention="matlab"), "convention"),
+        (dict(method="h2", h=0), "h"),
+        (dict(method="h2", h=4), "h"),
+        (dict(eta_deg=0.0), "eta_deg"),
+    ],
+)
+def test_pgr_option_errors(ref_grasps, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jaxgrasp.pgr(ref_grasps[3], **kwargs)
+
+
+@pytest.mark.parametrize(
+    "params,match",
+    [
+        (dict(mu=0.0), "mu"), (dict(fmin=-1.0), "fmin"), (dict(fmin=5.0, fmax=5.0), "fmax"),
+        (dict(k=0.0), "k"),
+    ],
+)
+def test_param_errors(ref_grasps, params, match):
+    with pytest.raises(ValueError, match=match):
+        jaxgrasp.pcr(ref_grasps[3], jaxgrasp.QualityParams(**params))
+
+
+def test_exact_limit(hand):
+    contacts = [(f, l, 0.5) for f in range(1, 6) for l in (1, 2, 3, 4)][:17]
+    g = hand.grasp(contacts)
+    with pytest.raises(ValueError, match="allow_large"):
+        jaxgrasp.pgr(g, method="exact")
+
+
+def test_states_errors(ref_grasps):
+    with pytest.raises(ValueError, match="states"):
+        jaxgrasp.configuration_quality(ref_grasps[3], [1, 2])
+    with pytest.raises(ValueError, match="states"):
+        jaxgrasp.configuration_quality(ref_grasps[3], [1, 2, 4])
+
+
+def test_non_finite_grasp_is_flagged(ref_grasps):
+    g = ref_grasps[3]
+    bad = g.replace(points=g.points.at[0, 0].set(np.nan))
+    r = jaxgrasp.pcr(bad)
+    assert int(r.status) == jaxgrasp.Status.NONFINITE and np.isnan(float(r.value))
