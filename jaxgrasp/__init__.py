@@ -14,6 +14,8 @@ from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
 from jaxgrasp import hands
 
+__version__ = "0.1.0"
+
 __all__ = [
     "EXACT_NC_LIMIT",
     "Grasp",

@@ -1,9 +1,9 @@
 """Damped Newton minimisation of the barrier cost over the internal-force coordinates y.
 
 One bounded ``lax.while_loop`` per problem (vmapped over configurations and grasps). Each
-step solves ``H dy = -g`` and takes the largest step ``t`` in ``{1, 1/2, ..., 2^-29}`` that
-satisfies Armijo's condition ``V(y + t dy) <= V(y) - 1e-4 t delta^2`` (all 30 trial values
-are evaluated at once: branch-free under vmap). V is convex and C2 in y (Pozzi et al. 2017),
+step solves ``H dy = -g`` and takes the largest of 8 trial step sizes that satisfies Armijo's
+condition ``V(y + t dy) <= V(y) - 1e-4 t delta^2`` (all trial values are evaluated at once:
+branch-free under vmap; see :func:`run`). V is convex and C2 in y (Pozzi et al. 2017),
 so the iteration converges to the global minimum.
 
 Convergence criterion: the Newton decrement ``delta^2 = -g^T dy`` estimates twice the gap
@@ -35,8 +35,10 @@ class Status(enum.IntEnum):
 
 
 _RUNNING = -1
-_N_TRIALS = 30
+_N_TRIALS = 8  # step sizes tried at once: tscale * 4^-j, j < _N_TRIALS
+_SHRINK = 0.25
 _ARMIJO = 1e-4
+_MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
 
 
 @jax.tree_util.register_dataclass
@@ -133,6 +135,7 @@ class _State:
     g: jax.Array
     dy: jax.Array
     dec2: jax.Array
+    tscale: jax.Array
     step: jax.Array
     status: jax.Array
 
@@ -161,28 +164,36 @@ def init_state(pb: Problem, rtol) -> _State:
     y = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
-    return _State(y, V, g, dy, dec2, jnp.int32(0), status_of(V, g, dec2))
+    return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))
 
 
 def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
-    """Continue the Newton iteration until it stops or ``state.step == max_steps``."""
+    """Continue the Newton iteration until it stops or ``state.step == max_steps``.
+
+    Each step tries the step sizes ``tscale * 4^-j`` (j < 8) at once and takes the largest
+    that satisfies Armijo's condition; ``tscale`` starts at 1, grows back by 4 after a success
+    and shrinks by 4^8 after a step where none succeeded (which leaves y unchanged). The line
+    search has STALLED when ``tscale`` falls below 1e-18.
+    """
     value, full, direction, status_of = _functions(pb, rtol)
-    ts = 0.5 ** jnp.arange(_N_TRIALS, dtype=pb.f0.dtype)
+    powers = _SHRINK ** jnp.arange(_N_TRIALS, dtype=pb.f0.dtype)
 
     def cond(st: _State):
         return (st.status == _RUNNING) & (st.step < max_steps)
 
     def body(st: _State):
+        ts = st.tscale * powers
         trial = jax.vmap(lambda t: value(st.y + t * st.dy))(ts)
         ok = trial <= st.V - _ARMIJO * ts * st.dec2
         found = jnp.any(ok)
         t = ts[jnp.argmax(ok)]
         y = jnp.where(found, st.y + t * st.dy, st.y)
+        tscale = jnp.where(found, jnp.minimum(1.0, t / _SHRINK), ts[-1] * _SHRINK)
         V, g, H = full(y)
         dy, dec2 = direction(g, H)
         status = status_of(V, g, dec2)
-        status = jnp.where((status == _RUNNING) & ~found, Status.STALLED, status)
-        return _State(y, V, g, dy, dec2, st.step + 1, status.astype(jnp.int32))
+        status = jnp.where((status == _RUNNING) & (tscale < _MIN_SCALE), Status.STALLED, status)
+        return _State(y, V, g, dy, dec2, tscale, st.step + 1, status.astype(jnp.int32))
 
     return lax.while_loop(cond, body, state)
 
@@ -201,7 +212,7 @@ def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
     return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
 
 
-def minimize_batch(pb: Problem, *, rtol, max_steps, first_steps=12, straggler_batch=None):
+def minimize_batch(pb: Problem, *, rtol, max_steps, first_steps=8, straggler_batch=None):
     """Minimise a batch of problems (leading axis), compacting the slow ones.
 
     A vmapped while loop runs until its slowest member stops. Here every problem first gets

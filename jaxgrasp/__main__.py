@@ -1,0 +1,5 @@
+import sys
+
+from jaxgrasp._cli import main
+
+sys.exit(main())
