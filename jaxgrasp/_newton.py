@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxgrasp._cost import barrier_cost, contact_terms
+from jaxgrasp._linalg import spd_solve
 
 
 class Status(enum.IntEnum):
@@ -52,31 +53,6 @@ class NewtonResult:
     n_steps: jax.Array  # int32
     decrement: jax.Array  # delta^2 / 2 at y (absolute)
     grad_norm: jax.Array  # |grad V(y)|
-
-
-def spd_solve(H, g, rel_shift=1e-13):
-    """Solve ``(H + rho I) x = g`` for a symmetric PSD H by an unrolled Cholesky.
-
-    ``rho = rel_shift * max(diag H)`` keeps the factorisation finite when H is singular to
-    working precision (directions whose curvature float64 cannot resolve); pure array ops, so
-    it vectorises under vmap without LAPACK calls.
-    """
-    n = H.shape[-1]
-    rho = rel_shift * jnp.max(jnp.diag(H)) + 1e-300
-    A = H + rho * jnp.eye(n, dtype=H.dtype)
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        d = A[j, j] - sum(L[j][p] * L[j][p] for p in range(j))
-        L[j][j] = jnp.sqrt(jnp.maximum(d, rho))
-        for i in range(j + 1, n):
-            L[i][j] = (A[i, j] - sum(L[i][p] * L[j][p] for p in range(j))) / L[j][j]
-    z = [None] * n
-    for i in range(n):
-        z[i] = (g[i] - sum(L[i][p] * z[p] for p in range(i))) / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (z[i] - sum(L[p][i] * x[p] for p in range(i + 1, n))) / L[i][i]
-    return jnp.stack(x) if n else jnp.zeros_like(g)
 
 
 def _model(f0, E, nu, active, attached, mu, fmin, fmax, k):
@@ -212,33 +188,37 @@ def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
     return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
 
 
-def minimize_batch(pb: Problem, *, rtol, max_steps, first_steps=8, straggler_batch=None):
+def minimize_batch(pb: Problem, *, rtol, max_steps, schedule=((1, 8), (8, 16), (64, None))):
     """Minimise a batch of problems (leading axis), compacting the slow ones.
 
-    A vmapped while loop runs until its slowest member stops. Here every problem first gets
-    ``first_steps`` steps together; the few still running are then gathered
-    ``straggler_batch`` at a time and continued to ``max_steps`` (the result is the same as
-    running each problem alone, only the schedule differs).
+    A vmapped while loop runs until its slowest member stops, and a few problems need many
+    more steps than the median (5 on the paradigmatic grasps). ``schedule`` lists stages
+    ``(divisor, steps)``: in each stage the problems still running are gathered
+    ``n // divisor`` at a time and continued up to ``steps`` total steps (None: max_steps).
+    The result is the same as running each problem alone; only the schedule differs.
     """
     n = pb.f0.shape[0]
-    R = straggler_batch or max(1, n // 8)
-    R = min(R, n)
     states = jax.vmap(lambda p: init_state(p, rtol))(pb)
-    first = min(first_steps, max_steps)
-    states = jax.vmap(lambda p, s: run(p, s, rtol, first))(pb, states)
 
-    def pending(st):
-        return (st.status == _RUNNING) & (st.step < max_steps)
+    def pending(st, limit):
+        return (st.status == _RUNNING) & (st.step < limit)
 
-    def cond(st):
-        return jnp.any(pending(st))
+    for divisor, steps in schedule:
+        limit = max_steps if steps is None else min(steps, max_steps)
+        R = max(1, min(n, n // divisor))
+        if R == n:
+            states = jax.vmap(lambda p, s: run(p, s, rtol, limit))(pb, states)
+            continue
 
-    def body(st):
-        order = jnp.argsort(~pending(st), stable=True)[:R]
-        sub_pb = jax.tree_util.tree_map(lambda x: x[order], pb)
-        sub_st = jax.tree_util.tree_map(lambda x: x[order], st)
-        sub_st = jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(sub_pb, sub_st)
-        return jax.tree_util.tree_map(lambda x, u: x.at[order].set(u), st, sub_st)
+        def cond(st, limit=limit):
+            return jnp.any(pending(st, limit))
 
-    states = lax.while_loop(cond, body, states)
+        def body(st, limit=limit, R=R):
+            order = jnp.argsort(~pending(st, limit), stable=True)[:R]
+            sub_pb = jax.tree_util.tree_map(lambda x: x[order], pb)
+            sub_st = jax.tree_util.tree_map(lambda x: x[order], st)
+            sub_st = jax.vmap(lambda p, s: run(p, s, rtol, limit))(sub_pb, sub_st)
+            return jax.tree_util.tree_map(lambda x, u: x.at[order].set(u), st, sub_st)
+
+        states = lax.while_loop(cond, body, states)
     return finish(states)
