@@ -267,9 +267,35 @@ def _unflatten(res: QualityResult, batch):
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
 
 
-@functools.partial(jax.jit, static_argnames=("convention",))
-def _pcr_batched(grasp, params, convention):
-    return jax.vmap(lambda g, p: _pcr_one(g, p, convention))(grasp, params)
+def _pcr_many(grasp, params, convention):
+    """PCR of a batch of grasps (leading axis) in one compacted Newton solve."""
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(grasp, params)
+    n, nc = grasp.points.shape[:2]
+    states = jnp.full((n, nc), ATTACHED, jnp.int32)
+    pb, B, feasible = jax.vmap(lambda pr, st: _setup(pr, st, params.rank_rtol))(pre, states)
+    res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
+    sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
+    one = jnp.ones((n,), jnp.int64)
+    return jax.vmap(lambda so, st, o: _result(so, st, o, so["feasible"].astype(jnp.int64),
+                                               (so["feasible"] & ~so["good"]).astype(jnp.int64))
+                    )(sol, states, one)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
+def _pcr_batched(grasp, params, convention, chunk):
+    n = grasp.points.shape[0]
+    if n <= chunk:
+        return _pcr_many(grasp, params, convention)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
+        return x.reshape((n_chunks, chunk) + x.shape[1:])
+
+    xs = jax.tree_util.tree_map(split, (grasp, params))
+    out = lax.map(lambda gp: _pcr_many(gp[0], gp[1], convention), xs)
+    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n], out)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "method", "h", "eta_deg", "chunk"))
@@ -308,7 +334,8 @@ def _check_param_values(params: QualityParams):
         raise ValueError(f"params.k: expected a barrier margin > 0, got {k}")
 
 
-def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper"):
+def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper",
+        chunk: int = 1024):
     """Return the Potential Contact Robustness: every contact attached (Eq. (12)).
 
     ``PCR = 1 / min_y V(-G_K^R w + E y)``, 0 when ``K^(1/2) G^T`` has rank < 6.
@@ -317,6 +344,7 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
       grasp: a Grasp, optionally with leading batch axes.
       params: QualityParams (default mu 0.8, fmin 1, fmax 30, k 1e-3).
       convention: "paper" or "syngrasp" (only matters for stiffness that is not isotropic).
+      chunk: grasps per compacted Newton batch when the grasp is batched.
 
     Returns:
       A :class:`QualityResult` (batched like the grasp).
@@ -330,8 +358,10 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
       (24.7509, 0)
     """
     params = _check_common(grasp, params, convention)
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch = _flatten(grasp, params)
-    return _unflatten(_pcr_batched(flat, fparams, convention), batch)
+    return _unflatten(_pcr_batched(flat, fparams, convention, int(chunk)), batch)
 
 
 def pgr(
@@ -396,9 +426,11 @@ def pgr(
         raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    most = table.shape[0] if method == "h2" else 3**nc
+    chunk = min(int(chunk), most)  # never pad a small search up to a large chunk
     flat, fparams, batch = _flatten(grasp, params)
     res = _pgr_batched(flat, fparams, table, convention, method,
-                       int(h) if method == "h2" else 0, float(eta_deg), int(chunk))
+                       int(h) if method == "h2" else 0, float(eta_deg), chunk)
     return _unflatten(res, batch)
 
 
