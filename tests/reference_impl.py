@@ -142,3 +142,30 @@ def configuration_quality(grasp_np: dict, states, convention="paper", mu=0.8, fm
         if best is None or r.fun < best.fun:
             best = r
     return float(np.exp(-best.fun)), world(best.x)
+
+
+def syngrasp_nelder_mead(grasp_np: dict, states, convention="syngrasp", mu=0.8, fmin=1.0,
+                         fmax=30.0, k=1e-3):
+    """SynGrasp 2.2's algorithm for one configuration: Nelder-Mead on V from y = 0.5.
+
+    fminsearch options as in SG_PGRbruteforce.m: TolX = TolFun = 1e-3, 5000 evaluations.
+    Returns the quality 1/V (0 if infeasible).
+    """
+    prob, dim, feasible = configuration_problem(
+        grasp_np["points"], grasp_np["normals"], grasp_np["center"], grasp_np["J"],
+        grasp_np["S"], grasp_np["stiffness"], grasp_np["Kq"], grasp_np["Kz"], grasp_np["w"],
+        states, convention,
+    )
+    if not feasible:
+        return 0.0
+    reduced, _, info, dim = prob
+    normals = grasp_np["normals"]
+
+    def V(y):
+        return cost(reduced(y), info, normals, convention, mu, fmin, fmax, k)
+
+    if dim == 0:
+        return 1.0 / V(np.zeros(0))
+    r = sopt.minimize(V, np.full(dim, 0.5), method="Nelder-Mead",
+                      options=dict(xatol=1e-3, fatol=1e-3, maxiter=50000, maxfev=5000))
+    return 1.0 / r.fun

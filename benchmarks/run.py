@@ -1,0 +1,206 @@
+"""jaxgrasp benchmark suite: PGR scaling with nc and PCR throughput with batch size.
+
+Usage (from the repository root):
+
+    python benchmarks/run.py            # the suite (nc up to 12; --nc 15 adds the full PGR)
+    python benchmarks/run.py --quick    # a smoke run at tiny sizes
+
+Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png} and machine.md.
+Times exclude compilation (reported separately: first call minus the median of the runs);
+each time is the median of --repeats runs. The SciPy baseline is SynGrasp's algorithm
+(per-configuration Nelder-Mead, TolX = TolFun = 1e-3, y0 = 0.5) on the same model, timed on
+a sample of configurations side by side and extrapolated per configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))  # the independent NumPy/SciPy reference
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxgrasp  # noqa: E402
+from jaxgrasp import hands  # noqa: E402
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        cpu = platform.processor() or cpu
+    dev = jax.devices()[0]
+    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
+            f"Python {platform.python_version()}, JAX {jax.__version__}, device "
+            f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}")
+
+
+def timed(fn, repeats):
+    t0 = time.perf_counter()
+    out = fn()
+    jax.block_until_ready(out)
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        runs.append(time.perf_counter() - t0)
+    med = statistics.median(runs)
+    return out, med, max(first - med, 0.0)
+
+
+def scipy_per_config(grasp, n_sample, seed=0):
+    import reference_impl as ref
+    from conftest import as_numpy
+
+    gn = as_numpy(grasp)
+    rng = np.random.default_rng(seed)
+    configs = rng.integers(1, 4, size=(n_sample, grasp.nc))
+    t0 = time.perf_counter()
+    vals = [ref.syngrasp_nelder_mead(gn, st) for st in configs]
+    dt = (time.perf_counter() - t0) / n_sample
+    ours = jaxgrasp.configuration_quality(
+        jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_sample,) + x.shape), grasp),
+        configs, convention="syngrasp")
+    ours = np.asarray(ours.value)
+    vals = np.asarray(vals)
+    big = vals > 1e-6
+    rel = np.max(np.abs(ours[big] - vals[big]) / vals[big]) if big.any() else 0.0
+    return dt, float(rel)
+
+
+def pgr_scaling(ncs, repeats, scipy_sample, out):
+    hand = hands.paradigmatic()
+    rows = []
+    for nc in ncs:
+        g = hand.grasp(hands.reference_contacts(nc))
+        row = dict(nc=nc, configurations=3**nc)
+        for method in ("exact", "h1", "h2"):
+            reps = repeats if (method != "exact" or nc <= 10) else 1
+            r, t, tc = timed(lambda m=method: jaxgrasp.pgr(g, method=m, convention="syngrasp"),
+                             reps)
+            row[f"{method}_s"] = t
+            row[f"{method}_compile_s"] = tc
+            row[f"{method}_value"] = float(r.value)
+            row[f"{method}_status"] = jaxgrasp.Status(int(r.status)).name
+        row["exact_us_per_config"] = row["exact_s"] / 3**nc * 1e6
+        if scipy_sample:
+            dt, rel = scipy_per_config(g, scipy_sample)
+            row["scipy_s_per_config"] = dt
+            row["scipy_exact_extrapolated_s"] = dt * 3**nc
+            row["speedup_per_config"] = dt / (row["exact_s"] / 3**nc)
+            row["scipy_max_rel_diff"] = rel
+        rows.append(row)
+        print(row, flush=True)
+    write(rows, out / "pgr_scaling")
+    plot_scaling(rows, out / "pgr_scaling.png")
+    return rows
+
+
+def pcr_throughput(nc, sizes, repeats, out):
+    hand = hands.paradigmatic()
+    g = hand.grasp(hands.reference_contacts(nc))
+    rows = []
+    for n in sizes:
+        gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+        scale = 1.0 + 0.01 * jnp.sin(jnp.arange(n, dtype=jnp.float64))
+        gb = gb.replace(J=gb.J * scale[:, None, None])  # distinct problems
+        r, t, tc = timed(lambda: jaxgrasp.pcr(gb), repeats)
+        conv = float(np.mean(np.asarray(r.status) == 0))
+        rows.append(dict(nc=nc, batch=n, seconds=t, grasps_per_s=n / t, compile_s=tc,
+                         converged_fraction=conv))
+        print(rows[-1], flush=True)
+    write(rows, out / "pcr_throughput")
+    plot_throughput(rows, out / "pcr_throughput.png")
+    return rows
+
+
+def write(rows, stem):
+    keys = list(rows[0].keys())
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with open(stem.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = [f"Machine: {machine()}", "", "| " + " | ".join(keys) + " |",
+             "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def plot_scaling(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    nc = [r["nc"] for r in rows]
+    for m in ("exact", "h1", "h2"):
+        ax.semilogy(nc, [r[f"{m}_s"] for r in rows], "o-", label=f"jaxgrasp {m}")
+    if "scipy_exact_extrapolated_s" in rows[0]:
+        ax.semilogy(nc, [r["scipy_exact_extrapolated_s"] for r in rows], "k--",
+                    label="SciPy Nelder-Mead, exact (per config x 3^nc)")
+    ax.set_xlabel("number of contacts nc")
+    ax.set_ylabel("time [s] (after compilation)")
+    ax.set_title("PGR computation time (cf. Pozzi et al. 2017, Fig. 5)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_throughput(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.loglog([r["batch"] for r in rows], [r["grasps_per_s"] for r in rows], "o-")
+    ax.set_xlabel("batch size (grasps)")
+    ax.set_ylabel("PCR grasps / s")
+    ax.set_title(f"Batched PCR throughput, nc = {rows[0]['nc']}")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run at tiny sizes")
+    ap.add_argument("--nc", type=int, nargs="+", help="contact counts for pgr_scaling")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--scipy-sample", type=int, default=20)
+    ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.quick:
+        ncs, sizes, args.repeats, args.scipy_sample = args.nc or [3, 4], [1, 16], 1, 3
+    else:
+        ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12], [1, 10, 100, 1000, 10000, 100000]
+    (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
+    pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
+    pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""Batched scoring at scale: no deadlock at batch >= 2048, chunked == unchunked, smoke bench."""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxgrasp
+from jaxgrasp import hands
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+_BIG_BATCH = r"""
+import jax, jax.numpy as jnp, numpy as np
+import jaxgrasp
+from jaxgrasp import hands
+g = hands.paradigmatic().grasp(hands.reference_contacts(6))
+n = 4096
+gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+gb = gb.replace(J=gb.J * (1 + 0.01 * jnp.sin(jnp.arange(n, dtype=jnp.float64)))[:, None, None])
+r = jaxgrasp.pcr(gb, chunk=4096)
+assert np.all(np.asarray(r.status) == 0)
+print("ok", float(r.value[0]))
+"""
+
+
+def test_large_vmapped_batch_does_not_hang():
+    """jaxlib 0.10.2 was seen to deadlock in vmapped LAPACK programs at batch >= 2048.
+
+    The library sets the XLA flag that cures it; run in a fresh process (the flag only acts
+    before JAX's CPU backend starts) with a hard timeout.
+    """
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", _BIG_BATCH], capture_output=True, text=True,
+                         timeout=600, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("ok")
+
+
+def test_xla_flag_is_set():
+    assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
+
+
+def test_chunked_equals_unchunked(hand):
+    g = hand.grasp(hands.reference_contacts(4))
+    n = 10
+    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+    gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
+    a = jaxgrasp.pcr(gb, chunk=4)
+    b = jaxgrasp.pcr(gb, chunk=16)
+    np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-10)
+    ex_small = jaxgrasp.pgr(g, method="exact", chunk=7)
+    ex_big = jaxgrasp.pgr(g, method="exact", chunk=81)
+    np.testing.assert_allclose(float(ex_small.value), float(ex_big.value), rtol=1e-10)
+    assert ex_small.states.tolist() == ex_big.states.tolist()
+    assert int(ex_small.n_feasible) == int(ex_big.n_feasible)
+
+
+def test_benchmark_smoke(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick",
+                          "--nc", "3", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name in ("pgr_scaling", "pcr_throughput"):
+        for ext in ("md", "csv", "png"):
+            assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
+    table = (tmp_path / "pgr_scaling.md").read_text()
+    assert "Machine:" in table and "24.75" in table
