@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -218,32 +217,35 @@ def _search(pre, params, gen, count, chunk):
     return best_i, n_feas, n_bad, bad_ub >= best_v
 
 
-def _h1_free(pre, grasp, params, convention, eta_deg):
-    """Contacts H1 leaves free; the others are fixed sliding (Pozzi et al. 2017, Sec. III-C)."""
-    pcr = _pcr_one(grasp, params, convention)
-    lam = pcr.lam.reshape(grasp.nc, 3)
+def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
+    """Contacts that H1 leaves free; the others are fixed sliding (Pozzi et al. 2017, III-C).
+
+    A contact is fixed sliding when its PCR force ``lam_i`` makes an angle beta with the
+    normal such that ``phi - beta < eta`` (phi = atan mu: within eta of the friction-cone
+    boundary); SynGrasp 2.2 also fixes ``beta < eta``. A zero force leaves the contact free.
+
+    Args:
+      lam: (..., nc, 3) PCR forces. normals: (..., nc, 3). mu: broadcastable to (..., nc).
+    """
     norm = jnp.linalg.norm(lam, axis=-1)
-    cosb = jnp.sum(lam * grasp.normals, -1) / jnp.where(norm > 0, norm, 1.0)
+    cosb = jnp.sum(lam * normals, -1) / jnp.where(norm > 0, norm, 1.0)
     beta = jnp.degrees(jnp.arccos(jnp.clip(cosb, -1.0, 1.0)))
-    phi = jnp.degrees(jnp.arctan(pre.mu))
+    phi = jnp.degrees(jnp.arctan(mu))
     sliding = (phi - beta < eta_deg) & (norm > 0)
-    if convention == "syngrasp":  # SynGrasp 2.2 also fixes forces within eta of the normal
+    if convention == "syngrasp":
         sliding = sliding | ((beta < eta_deg) & (norm > 0))
     return ~sliding
 
 
-def _pgr_one(grasp, params, convention, method, h, eta_deg, chunk, table):
+def _pgr_one(grasp, params, convention, chunk, table, free):
+    """Best configuration of one grasp: ``table`` rows if given, else 3^m over ``free``."""
     nc = grasp.nc
     pre = _prepare(grasp, params, convention)
     fixed = jnp.full((nc,), SLIDING, jnp.int32)
-    if method == "h2":
+    if table is not None:
         gen = lambda i: table[i]  # noqa: E731
         count = jnp.int64(table.shape[0])
     else:
-        if method == "exact":
-            free = jnp.ones((nc,), bool)
-        else:
-            free = _h1_free(pre, grasp, params, convention, eta_deg)
         gen = lambda i: decode_free(i, free, fixed)  # noqa: E731
         count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
     best_i, n_feas, n_bad, in_doubt = _search(pre, params, gen, count, chunk)
@@ -298,11 +300,16 @@ def _pcr_batched(grasp, params, convention, chunk):
     return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n], out)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "method", "h", "eta_deg", "chunk"))
-def _pgr_batched(grasp, params, table, convention, method, h, eta_deg, chunk):
-    return jax.vmap(
-        lambda g, p: _pgr_one(g, p, convention, method, h, eta_deg, chunk, table)
-    )(grasp, params)
+@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
+def _pgr_table(grasp, params, table, convention, chunk):
+    return jax.vmap(lambda g, p: _pgr_one(g, p, convention, chunk, table, None))(grasp, params)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
+def _pgr_enumerate(grasp, params, free, convention, chunk):
+    # exact (all free) and H1 (free mask from the PCR forces) share this compiled search
+    return jax.vmap(lambda g, p, f: _pgr_one(g, p, convention, chunk, None, f))(
+        grasp, params, free)
 
 
 def _check_common(grasp, params, convention):
@@ -410,27 +417,30 @@ def pgr(
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     nc = grasp.nc
-    if method == "h2":
-        if int(h) != h or not 1 <= h <= nc:
-            raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h!r}")
-        table = jnp.asarray(h2_configurations(nc, int(h)))
-    else:
-        table = jnp.zeros((1, nc), jnp.int32)
-        if method == "exact" and nc > EXACT_NC_LIMIT and not allow_large:
-            raise ValueError(
-                f"method='exact' with nc={nc} contacts means 3^{nc} = {3**nc:.3g} "
-                f"configurations; above nc={EXACT_NC_LIMIT} pass allow_large=True, or use "
-                "method='h1' or 'h2'"
-            )
+    if method == "h2" and (int(h) != h or not 1 <= h <= nc):
+        raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h!r}")
+    if method == "exact" and nc > EXACT_NC_LIMIT and not allow_large:
+        raise ValueError(
+            f"method='exact' with nc={nc} contacts means 3^{nc} = {3**nc:.3g} "
+            f"configurations; above nc={EXACT_NC_LIMIT} pass allow_large=True, or use "
+            "method='h1' or 'h2'"
+        )
     if not eta_deg > 0:
         raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
-    most = table.shape[0] if method == "h2" else 3**nc
-    chunk = min(int(chunk), most)  # never pad a small search up to a large chunk
     flat, fparams, batch = _flatten(grasp, params)
-    res = _pgr_batched(flat, fparams, table, convention, method,
-                       int(h) if method == "h2" else 0, float(eta_deg), chunk)
+    n = flat.points.shape[0]
+    if method == "h2":
+        table = jnp.asarray(h2_configurations(nc, int(h)))
+        res = _pgr_table(flat, fparams, table, convention, min(int(chunk), table.shape[0]))
+    else:
+        if method == "exact":
+            free = jnp.ones((n, nc), bool)
+        else:
+            lam = _pcr_batched(flat, fparams, convention, 1024).lam.reshape(n, nc, 3)
+            free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
+        res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc))
     return _unflatten(res, batch)
 
 

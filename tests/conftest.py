@@ -50,3 +50,8 @@ def as_numpy(grasp):
         stiffness=np.asarray(grasp.contact_stiffness), Kq=np.asarray(grasp.Kq),
         Kz=np.asarray(grasp.Kz), w=np.asarray(grasp.w),
     )
+
+
+def pytest_configure(config):
+    # warnings are errors (also set in pyproject.toml, repeated so the suite never runs lax)
+    config.addinivalue_line("filterwarnings", "error")

@@ -155,3 +155,14 @@ def test_no_recompile(ref_grasps):
     jaxgrasp.pcr(g.replace(points=g.points + 1.0))
     jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.5))
     assert _measures._pcr_batched._cache_size() == before
+
+
+def test_exact_and_h1_share_one_compiled_search(ref_grasps):
+    from jaxgrasp import _measures
+
+    g = ref_grasps[4]
+    jaxgrasp.pgr(g, method="exact")
+    before = _measures._pgr_enumerate._cache_size()
+    jaxgrasp.pgr(g, method="h1")
+    jaxgrasp.pgr(g.replace(points=g.points * 1.01), method="exact")
+    assert _measures._pgr_enumerate._cache_size() == before
