@@ -1,9 +1,10 @@
 """Damped Newton minimisation of the barrier cost over the internal-force coordinates y.
 
 One bounded ``lax.while_loop`` per problem (vmapped over configurations and grasps). Each
-step solves ``H dy = -g`` and takes the largest of 8 trial step sizes that satisfies Armijo's
-condition ``V(y + t dy) <= V(y) - 1e-4 t delta^2`` (all trial values are evaluated at once:
-branch-free under vmap; see :func:`run`). V is convex and C2 in y (Pozzi et al. 2017),
+step solves ``H dy = -g`` and takes, among 8 trial step sizes (3 longer than the Newton
+step) that satisfy Armijo's condition ``V(y + t dy) <= V(y) - 1e-4 t delta^2``, the one with
+the lowest V (all trial values are evaluated at once: branch-free under vmap; see
+:func:`run`). V is convex and C2 in y (Pozzi et al. 2017),
 so the iteration converges to the global minimum.
 
 Convergence criterion: the Newton decrement ``delta^2 = -g^T dy`` estimates twice the gap
@@ -36,7 +37,8 @@ class Status(enum.IntEnum):
 
 
 _RUNNING = -1
-_N_TRIALS = 8  # step sizes tried at once: tscale * 4^-j, j < _N_TRIALS
+_N_TRIALS = 8  # step sizes tried at once: tscale * 4^(_N_LONG - j), j < _N_TRIALS
+_N_LONG = 3  # trials longer than the Newton step: 64, 16, 4 (minima far away, flat tails)
 _SHRINK = 0.25
 _ARMIJO = 1e-4
 _MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
@@ -146,25 +148,31 @@ def init_state(pb: Problem, rtol) -> _State:
 def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
     """Continue the Newton iteration until it stops or ``state.step == max_steps``.
 
-    Each step tries the step sizes ``tscale * 4^-j`` (j < 8) at once and takes the largest
-    that satisfies Armijo's condition; ``tscale`` starts at 1, grows back by 4 after a success
-    and shrinks by 4^8 after a step where none succeeded (which leaves y unchanged). The line
-    search has STALLED when ``tscale`` falls below 1e-18.
+    Each step evaluates V at ``y + t dy`` for ``t = tscale * 4^(3 - j)``, j < 8 (64, 16, 4,
+    1, 1/4, ... times the scale) at once and takes, among the t that satisfy Armijo's
+    condition, the one with the lowest V. Near a minimum that is the Newton step t = 1
+    (quadratic convergence); where the infimum lies far away along a flat direction (a
+    hopeless configuration whose barrier terms decay like 1/sigma^2) the long steps turn
+    Newton's slow linear approach into a fast one. ``tscale`` (at most 1) shrinks by 4^8 after
+    a step where no trial decreased V (y is then unchanged) and grows back by 4 after a
+    success; the line search has STALLED when it falls below 1e-18.
     """
     value, full, direction, status_of = _functions(pb, rtol)
-    powers = _SHRINK ** jnp.arange(_N_TRIALS, dtype=pb.f0.dtype)
+    mult = _SHRINK ** (jnp.arange(_N_TRIALS, dtype=pb.f0.dtype) - _N_LONG)
 
     def cond(st: _State):
         return (st.status == _RUNNING) & (st.step < max_steps)
 
     def body(st: _State):
-        ts = st.tscale * powers
+        ts = st.tscale * mult
         trial = jax.vmap(lambda t: value(st.y + t * st.dy))(ts)
         ok = trial <= st.V - _ARMIJO * ts * st.dec2
         found = jnp.any(ok)
-        t = ts[jnp.argmax(ok)]
+        j = jnp.argmin(jnp.where(ok, trial, jnp.inf))
+        t = ts[j]
         y = jnp.where(found, st.y + t * st.dy, st.y)
-        tscale = jnp.where(found, jnp.minimum(1.0, t / _SHRINK), ts[-1] * _SHRINK)
+        tscale = jnp.where(found, jnp.minimum(1.0, st.tscale / _SHRINK),
+                           st.tscale * _SHRINK**_N_TRIALS)
         V, g, H = full(y)
         dy, dec2 = direction(g, H)
         status = status_of(V, g, dec2)
@@ -188,14 +196,17 @@ def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
     return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
 
 
-def minimize_batch(pb: Problem, *, rtol, max_steps, schedule=((1, 8), (8, 16), (64, None))):
+def minimize_batch(pb: Problem, *, rtol, max_steps, schedule=((1, 8), (8, 16), (64, None)),
+                   min_batch=64):
     """Minimise a batch of problems (leading axis), compacting the slow ones.
 
     A vmapped while loop runs until its slowest member stops, and a few problems need many
     more steps than the median (5 on the paradigmatic grasps). ``schedule`` lists stages
     ``(divisor, steps)``: in each stage the problems still running are gathered
-    ``n // divisor`` at a time and continued up to ``steps`` total steps (None: max_steps).
-    The result is the same as running each problem alone; only the schedule differs.
+    ``max(n // divisor, min_batch)`` at a time and continued up to ``steps`` total steps
+    (None: max_steps); below ``min_batch`` a while-loop iteration costs more in overhead
+    than it saves. The result is the same as running each problem alone; only the schedule
+    differs.
     """
     n = pb.f0.shape[0]
     states = jax.vmap(lambda p: init_state(p, rtol))(pb)
@@ -205,7 +216,7 @@ def minimize_batch(pb: Problem, *, rtol, max_steps, schedule=((1, 8), (8, 16), (
 
     for divisor, steps in schedule:
         limit = max_steps if steps is None else min(steps, max_steps)
-        R = max(1, min(n, n // divisor))
+        R = min(n, max(min_batch, n // divisor))
         if R == n:
             states = jax.vmap(lambda p, s: run(p, s, rtol, limit))(pb, states)
             continue
