@@ -1,6 +1,7 @@
 """jaxgrasp: grasp robustness (PCR, PGR) of underactuated compliant hands in JAX."""
 
 from jaxgrasp import _config  # noqa: F401  (float64 and XLA flags first)
+from jaxgrasp._distributed import process_shard
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
 from jaxgrasp._measures import (
     EXACT_NC_LIMIT,
@@ -30,4 +31,5 @@ __all__ = [
     "make_grasp",
     "pcr",
     "pgr",
+    "process_shard",
 ]

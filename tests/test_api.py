@@ -9,7 +9,7 @@ from jaxgrasp import hands
 PUBLIC = [
     "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "Status",
     "configuration_quality", "contact_frames", "grasp_matrix", "hands",
-    "internal_force_basis", "make_grasp", "pcr", "pgr",
+    "internal_force_basis", "make_grasp", "pcr", "pgr", "process_shard",
 ]
 
 
