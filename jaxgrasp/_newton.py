@@ -42,6 +42,7 @@ _N_LONG = 3  # trials longer than the Newton step: 64, 16, 4 (minima far away, f
 _SHRINK = 0.25
 _ARMIJO = 1e-4
 _MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
+_START_SCALES = jnp.array([1.0, 0.0, 0.25, 0.5, 2.0, 4.0])
 
 
 @jax.tree_util.register_dataclass
@@ -137,9 +138,17 @@ def _functions(pb: Problem, rtol):
 
 
 def init_state(pb: Problem, rtol) -> _State:
-    """Newton state at the start point (unbatched)."""
-    _, full, direction, status_of = _functions(pb, rtol)
-    y = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
+    """Newton state at the start point (unbatched).
+
+    The start is the best (lowest V) of the least-squares point of :func:`start_point` and
+    its multiples 0, 1/4, 1/2, 2, 4: six cost evaluations that shorten the slowest solves
+    (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side).
+    """
+    value, full, direction, status_of = _functions(pb, rtol)
+    y_ls = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
+    # the least-squares point and scalings of it: keep the one of lowest V
+    cands = _START_SCALES[:, None] * y_ls[None, :]
+    y = cands[jnp.argmin(jax.vmap(value)(cands))]
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
     return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))
