@@ -166,15 +166,6 @@ def _result(sol, states, n_conf, n_feas, n_unconv, in_doubt=None) -> QualityResu
     )
 
 
-def _pcr_one(grasp, params, convention):
-    pre = _prepare(grasp, params, convention)
-    states = jnp.full((grasp.nc,), ATTACHED, jnp.int32)
-    sol = _solve(pre, states, params)
-    one = jnp.int64(1)
-    return _result(sol, states, one, sol["feasible"].astype(jnp.int64),
-                   (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
-
-
 #: an unconverged candidate is taken as possibly better than the best when its value, raised
 #: by this many times its relative decrement (the Newton estimate of its optimality gap),
 #: reaches the best value
@@ -269,25 +260,28 @@ def _unflatten(res: QualityResult, batch):
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
 
 
-def _pcr_many(grasp, params, convention):
-    """PCR of a batch of grasps (leading axis) in one compacted Newton solve."""
+def _single_result(sol, states) -> QualityResult:
+    """The result of one solved configuration."""
+    feasible = sol["feasible"].astype(jnp.int64)
+    return _result(sol, states, jnp.int64(1), feasible,
+                   (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
+
+
+def _quality_many(grasp, params, states, convention):
+    """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
     pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(grasp, params)
-    n, nc = grasp.points.shape[:2]
-    states = jnp.full((n, nc), ATTACHED, jnp.int32)
     pb, B, feasible = jax.vmap(lambda pr, st: _setup(pr, st, params.rank_rtol))(pre, states)
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
-    one = jnp.ones((n,), jnp.int64)
-    return jax.vmap(lambda so, st, o: _result(so, st, o, so["feasible"].astype(jnp.int64),
-                                               (so["feasible"] & ~so["good"]).astype(jnp.int64))
-                    )(sol, states, one)
+    return jax.vmap(_single_result)(sol, states)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "chunk"))
-def _pcr_batched(grasp, params, convention, chunk):
+def _quality_batched(grasp, params, states, convention, chunk):
+    """:func:`_quality_many` in chunks of ``chunk`` grasps (``lax.map`` over chunks)."""
     n = grasp.points.shape[0]
     if n <= chunk:
-        return _pcr_many(grasp, params, convention)
+        return _quality_many(grasp, params, states, convention)
     n_chunks = -(-n // chunk)
     pad = n_chunks * chunk - n
 
@@ -295,9 +289,13 @@ def _pcr_batched(grasp, params, convention, chunk):
         x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
         return x.reshape((n_chunks, chunk) + x.shape[1:])
 
-    xs = jax.tree_util.tree_map(split, (grasp, params))
-    out = lax.map(lambda gp: _pcr_many(gp[0], gp[1], convention), xs)
+    xs = jax.tree_util.tree_map(split, (grasp, params, states))
+    out = lax.map(lambda gps: _quality_many(*gps, convention), xs)
     return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n], out)
+
+
+def _all_attached(flat: Grasp):
+    return jnp.full(flat.points.shape[:2], ATTACHED, jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "chunk"))
@@ -368,7 +366,8 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch = _flatten(grasp, params)
-    return _unflatten(_pcr_batched(flat, fparams, convention, int(chunk)), batch)
+    return _unflatten(_quality_batched(flat, fparams, _all_attached(flat), convention,
+                                       int(chunk)), batch)
 
 
 def pgr(
@@ -438,7 +437,8 @@ def pgr(
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            lam = _pcr_batched(flat, fparams, convention, 1024).lam.reshape(n, nc, 3)
+            pcr_res = _quality_batched(flat, fparams, _all_attached(flat), convention, 1024)
+            lam = pcr_res.lam.reshape(n, nc, 3)
             free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
         res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc))
     return _unflatten(res, batch)
@@ -454,19 +454,8 @@ def _check_states(states, grasp: Grasp):
     return jnp.broadcast_to(jnp.asarray(st, jnp.int32), shape)
 
 
-@functools.partial(jax.jit, static_argnames=("convention",))
-def _configuration_batched(grasp, params, states, convention):
-    def one(g, p, st):
-        pre = _prepare(g, p, convention)
-        sol = _solve(pre, st, p)
-        return _result(sol, st, jnp.int64(1), sol["feasible"].astype(jnp.int64),
-                       (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
-
-    return jax.vmap(one)(grasp, params, states)
-
-
 def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
-                          convention: str = "paper") -> QualityResult:
+                          convention: str = "paper", chunk: int = 1024) -> QualityResult:
     """Return the quality ``1 / min_y V`` of one contact-state configuration.
 
     Args:
@@ -474,6 +463,7 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
       states: (nc,) or (..., nc) ints, 1 attached, 2 sliding, 3 detached.
       params: QualityParams.
       convention: "paper" or "syngrasp".
+      chunk: grasps per compacted Newton batch when the grasp is batched.
 
     Example:
       >>> import jaxgrasp
@@ -485,9 +475,11 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
     """
     params = _check_common(grasp, params, convention)
     states = _check_states(states, grasp)
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch = _flatten(grasp, params)
     n = flat.points.shape[0]
-    res = _configuration_batched(flat, fparams, states.reshape(n, grasp.nc), convention)
+    res = _quality_batched(flat, fparams, states.reshape(n, grasp.nc), convention, int(chunk))
     return _unflatten(res, batch)
 
 

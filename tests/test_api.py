@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 import jaxgrasp
-from jaxgrasp import hands
 
 PUBLIC = [
     "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "Status",

@@ -151,10 +151,10 @@ def test_no_recompile(ref_grasps):
 
     g = ref_grasps[3]
     jaxgrasp.pcr(g)
-    before = _measures._pcr_batched._cache_size()
+    before = _measures._quality_batched._cache_size()
     jaxgrasp.pcr(g.replace(points=g.points + 1.0))
     jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.5))
-    assert _measures._pcr_batched._cache_size() == before
+    assert _measures._quality_batched._cache_size() == before
 
 
 def test_exact_and_h1_share_one_compiled_search(ref_grasps):
