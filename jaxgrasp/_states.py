@@ -85,11 +85,6 @@ def decode_free(index, free, fixed_states):
     return jnp.where(free > 0, digit + 1, fixed_states).astype(jnp.int32)
 
 
-def exact_count(nc: int) -> int:
-    """Number of configurations of the exact PGR, 3^nc."""
-    return 3**nc
-
-
 def h2_configurations(nc: int, h: int) -> np.ndarray:
     """(C(nc, h), nc) configurations with h attached contacts and the rest detached.
 
