@@ -485,11 +485,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
 
 @functools.partial(jax.jit, static_argnames=("convention", "rank_rtol"))
 def _basis_one(grasp, states, convention, rank_rtol):
-    pre = _prepare(grasp, QualityParams(), convention)
-    i = jnp.arange(grasp.nc)
-    s = states - 1
-    return configuration_maps(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w,
-                              pre.B[i, s], pre.kc[i, s], pre.mask[i, s], rank_rtol)
+    pb, _, feasible = _setup(_prepare(grasp, QualityParams(), convention), states, rank_rtol)
+    return pb.f0, pb.E, pb.ycols, feasible
 
 
 def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
