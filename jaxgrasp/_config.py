@@ -7,6 +7,15 @@
   and more. ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` cures it on one host
   device. The flag must be in ``XLA_FLAGS`` before the CPU backend starts, so it is added here,
   before anything else of jaxgrasp touches JAX; a flag the user set already is left alone.
+* CPU devices: one XLA CPU device runs a vmapped program mostly on one core. jaxgrasp asks
+  for one host device per available core (``--xla_force_host_platform_device_count``, or
+  ``JAXGRASP_CPU_DEVICES``), and the configuration search runs on all of them. Programs with
+  LAPACK custom calls deadlock on jaxlib 0.10.2 when two host devices run them at once, so
+  the engine calls no LAPACK routine (see ``_linalg``).
+
+All of this only works if jaxgrasp is imported before JAX starts its CPU backend (the first
+array or ``jax.devices()`` call); otherwise JAX's own settings stay, and jaxgrasp uses the
+devices there are.
 """
 
 from __future__ import annotations
@@ -14,12 +23,28 @@ from __future__ import annotations
 import os
 
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+
+def _cpu_devices() -> int:
+    env = os.environ.get("JAXGRASP_CPU_DEVICES")
+    if env is not None:
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"JAXGRASP_CPU_DEVICES: expected a positive integer, got {env!r}")
+        return int(env)
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # not Linux
+        return max(os.cpu_count() or 1, 1)
 
 
 def _add_xla_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if _SCHEDULER_FLAG not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + _SCHEDULER_FLAG + "=false").strip()
+        flags = (flags + " " + _SCHEDULER_FLAG + "=false").strip()
+    if _DEVICES_FLAG not in flags:
+        flags = (flags + f" {_DEVICES_FLAG}={_cpu_devices()}").strip()
+    os.environ["XLA_FLAGS"] = flags
 
 
 _add_xla_flags()

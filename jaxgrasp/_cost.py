@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
 def barrier(sigma, k):
@@ -80,3 +81,47 @@ def barrier_cost(f, nu, active, attached, mu, fmin, fmax, k):
     p3 = barrier(alpha * r - fn, k)[0]
     v = jnp.where(active, p1 + p2, 0.0) + jnp.where(active & attached, p3, 0.0)
     return jnp.sum(v) / jnp.maximum(jnp.sum(active), 1)
+
+
+def least_terms(mu, fmin, fmax, k, iters=128):
+    """Per contact, the least barrier terms an attached and a sliding contact can have.
+
+    For any force, an attached contact's terms are at least
+    ``min_{fn >= 0} phi(fmin - fn) + phi(fn - fmax) + phi((alpha - 1) fn)`` (the terms grow
+    with |f| >= |fn|, and ``-fn`` is never better than ``fn``), a sliding contact's at least
+    the same without the friction term. Both are convex in fn; the minimiser is found by
+    bisection on the derivative, and the minimum is lowered by a relative 1e-9 so that it
+    stays a lower bound despite rounding. Since V is the mean of the active contacts' terms,
+    ``sum_i least_i / n_active`` bounds a configuration's optimal V from below: configurations
+    whose bound exceeds the best V found so far cannot be better and need no solve.
+
+    Args:
+      mu, fmin, fmax, k: (nc,) per-contact parameters.
+
+    Returns:
+      (attached, sliding): (nc,) lower bounds of the terms of one contact.
+    """
+    alpha = 1.0 / jnp.sqrt(1.0 + mu**2)
+
+    def slope(fn, friction):
+        d = -barrier(fmin - fn, k)[1] + barrier(fn - fmax, k)[1]
+        return d + friction * (alpha - 1.0) * barrier((alpha - 1.0) * fn, k)[1]
+
+    def value(fn, friction):
+        v = barrier(fmin - fn, k)[0] + barrier(fn - fmax, k)[0]
+        return v + friction * barrier((alpha - 1.0) * fn, k)[0]
+
+    def least(friction):
+        def body(_, lo_hi):
+            lo, hi = lo_hi
+            mid = 0.5 * (lo + hi)
+            up = slope(mid, friction) > 0
+            return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+        lo, hi = lax.fori_loop(0, iters, body, (jnp.zeros_like(fmax), fmax + 1.0 + k))
+        fn = 0.5 * (lo + hi)
+        v = jnp.minimum(jnp.minimum(value(lo, friction), value(hi, friction)),
+                        value(fn, friction))
+        return v * (1.0 - 1e-9)
+
+    return least(1.0), least(0.0)

@@ -17,8 +17,9 @@ leaves noise near 1e-8 that it counts as extra directions; see the reference REA
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
+
+from jaxgrasp._linalg import spd_solve_many, thin_qr
 
 _EPS = jnp.finfo(jnp.float64).eps
 # a singular value of the internal-force map below NOISE_FACTOR * eps * (a bound of the map's
@@ -31,7 +32,80 @@ def _safe_div(x, y):
     return jnp.where(ok, x / jnp.where(ok, y, 1.0), 0.0)
 
 
-def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, rank_rtol):
+def state_tables(G_blocks, J_blocks, B, kc, mask):
+    """Per contact and state, its share of ``G_C K J_C`` and ``J_C^T K J_C``.
+
+    Both products are sums over contacts of ``G_i D J_i`` and ``J_i^T D J_i`` with
+    ``D = B diag(k) B^T`` fixed by the contact's state, so a configuration's products are a
+    sum of table rows (one matrix product for a whole batch of configurations).
+
+    Args:
+      G_blocks: (6, nc, 3). J_blocks: (nc, 3, nq). B: (nc, 3, 3, 3) [contact, state, world,
+        component]. kc, mask: (nc, 3, 3) [contact, state, component].
+
+    Returns:
+      (nc, 2, 6 nq + nq (nq + 1) / 2): per contact, attached and sliding (a detached contact
+      adds nothing), ``G_i D J_i`` flat and the upper triangle of ``J_i^T D J_i``.
+    """
+    nq = J_blocks.shape[-1]
+    D = jnp.einsum("iskc,isc,islc->iskl", B[:, :2], jnp.where(mask, kc, 0.0)[:, :2], B[:, :2])
+    GJ = jnp.einsum("aik,iskl,ilq->isaq", G_blocks, D, J_blocks)
+    JJ = jnp.einsum("ikp,iskl,ilq->ispq", J_blocks, D, J_blocks)
+    nc = B.shape[0]
+    iu = jnp.triu_indices(nq)
+    return jnp.concatenate([GJ.reshape(nc, 2, 6 * nq), JJ[:, :, iu[0], iu[1]]], -1)
+
+
+def unpack_tables(t, nq):
+    """``(G_C K J_C, J_C^T K J_C)`` from a sum of :func:`state_tables` rows."""
+    GKJ = t[: 6 * nq].reshape(6, nq)
+    iu = jnp.triu_indices(nq)
+    U = jnp.zeros((nq, nq), t.dtype).at[iu].set(t[6 * nq:])
+    return GKJ, U + jnp.triu(U, 1).T
+
+
+def _tri_inverse_upper(R):
+    """Inverse of a small upper-triangular R (n, n) by unrolled back substitution."""
+    n = R.shape[-1]
+    rows = [None] * n
+    for i in reversed(range(n)):
+        e = jnp.zeros(n, R.dtype).at[i].set(1.0)
+        acc = e - sum((R[i, j] * rows[j] for j in range(i + 1, n)), jnp.zeros(n, R.dtype))
+        rows[i] = acc / R[i, i]
+    return jnp.stack(rows)
+
+
+def _pivoted_basis(M, tol_of):
+    """Orthonormal basis of range(M) (m, n) by Gram-Schmidt with column pivoting.
+
+    Each step takes the remaining column of largest norm (its norm ``r_kk`` is the k-th
+    pivot of a rank-revealing QR), orthogonalises the others against it twice, and keeps it
+    while ``r_kk > tol`` (``tol = tol_of(r_11)``). Returns Q (m, n) with zero columns beyond
+    the rank and the kept-column mask (n,).
+    """
+    m, n = M.shape
+    cols = M
+    qs, keep = [], []
+    tol = None
+    alive = jnp.ones(n, bool)
+    for k in range(n):
+        norms = jnp.where(alive, jnp.sum(cols * cols, 0), -1.0)
+        j = jnp.argmax(norms)
+        r = jnp.sqrt(jnp.maximum(norms[j], 0.0))
+        if tol is None:
+            tol = tol_of(r)
+        ok = r > tol
+        q = jnp.where(ok, cols[:, j] / jnp.where(ok, r, 1.0), 0.0)
+        alive = alive.at[j].set(False)
+        for _ in range(2):
+            cols = cols - q[:, None] * (q @ cols)[None, :]
+        qs.append(q)
+        keep.append(ok & (k == 0 or keep[-1]))
+    keep = jnp.stack(keep)
+    return jnp.stack(qs, 1) * keep[None, :], keep
+
+
+def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
     """Return the particular force, the internal-force basis and feasibility of a configuration.
 
     Args:
@@ -41,6 +115,7 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, rank_rtol):
       w: (6,) external wrench.
       B: (nc, 3, 3) selection basis of the configuration (world axis, component).
       kc: (nc, 3) stiffness of each component (0 where unused). mask: (nc, 3) used components.
+      tables: the configuration's sum of :func:`state_tables` rows.
       rank_rtol: relative rank tolerance.
 
     Returns:
@@ -51,33 +126,40 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, rank_rtol):
       feasible: bool scalar.
     """
     nc = B.shape[0]
+    nq = Kq.shape[0]
     nz = KqS.shape[1]
     Gc = jnp.einsum("aik,ikl->ail", G_blocks, B).reshape(6, 3 * nc)
-    Jc = jnp.einsum("ikl,ikq->ilq", B, J_blocks).reshape(3 * nc, -1)
     sk = jnp.sqrt(jnp.where(mask, kc, 0.0)).reshape(3 * nc)
     n_comp = jnp.sum(mask)
+    GKJ, JKJ = unpack_tables(tables, nq)
 
+    # K^(1/2) G_C^T = Q R (Householder): Q spans range(K^(1/2) G_C^T) when R is regular
     A = sk[:, None] * Gc.T  # (3nc, 6)
-    U, s, Vt = jnp.linalg.svd(A, full_matrices=False)
-    feasible = (n_comp >= 6) & (s[-1] > rank_rtol * s[0]) & (s[0] > 0)
+    if 3 * nc < 6:  # too few components: R would not be square (and rank 6 is impossible)
+        Q, R = thin_qr(jnp.pad(A, ((0, 6 - 3 * nc), (0, 0))))
+        Q = Q[: 3 * nc]
+    else:
+        Q, R = thin_qr(A)
+    Rinv = _tri_inverse_upper(R)
+    # rank test on the Frobenius condition number |R|_F |R^-1|_F, which lies between
+    # sigma_max / sigma_min and 6 times it (rounding noise of a rank-deficient A gives ~1e16)
+    kappa = jnp.linalg.norm(R) * jnp.linalg.norm(Rinv)  # inf or nan when R is singular
+    feasible = (n_comp >= 6) & jnp.isfinite(kappa) & (kappa * rank_rtol < 1.0)
+    Rinv = jnp.where(feasible, Rinv, 0.0)
 
-    f0 = -sk * (U @ _safe_div(Vt @ w, s))
+    # G_K^R w = K^(1/2) Q R^-T w ; (I - U U^T) K^(1/2) J_C = W with U^T K^(1/2) J_C = R^-T GKJ
+    f0 = -sk * (Q @ (Rinv.T @ w))
+    P = Rinv.T @ GKJ  # (6, nq)
+    Uq = JKJ - P.T @ P  # W^T W
+    Uq = 0.5 * (Uq + Uq.T)
+    XS = spd_solve_many(Uq + Kq, KqS)
+    JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
+    M = sk[:, None] * (sk[:, None] * JXS - Q @ (P @ XS))  # spans range(P), (3nc, nz)
 
-    KJ = sk[:, None] * Jc
-    W = KJ - U @ (U.T @ KJ)  # (I - U U^T) K^(1/2) J_C
-    Uq = W.T @ W
-    L = jnp.linalg.cholesky(Uq + Kq)
-    XS = jax.scipy.linalg.cho_solve((L, True), KqS)
-    M = sk[:, None] * (W @ XS)  # spans range(P), (3nc, nz)
-
-    Um, sm, _ = jnp.linalg.svd(M, full_matrices=False)
-    bound = jnp.max(sk) ** 2 * jnp.linalg.norm(Jc) * jnp.linalg.norm(XS)
-    tol = jnp.maximum(rank_rtol * sm[0], NOISE_FACTOR * _EPS * bound)
+    bound = jnp.max(sk) ** 2 * jnp.linalg.norm(J_blocks) * jnp.linalg.norm(XS)
     dim_internal = jnp.maximum(n_comp - 6, 0)
-    ycols = (sm > tol) & (jnp.arange(sm.shape[0]) < dim_internal) & feasible
-    if sm.shape[0] < nz:  # nz > 3 nc: pad the basis
-        pad = nz - sm.shape[0]
-        Um = jnp.pad(Um, ((0, 0), (0, pad)))
-        ycols = jnp.pad(ycols, (0, pad))
-    E = jnp.where(ycols[None, :], Um[:, :nz], 0.0)
-    return f0, E, ycols[:nz], feasible
+    Um, kept = _pivoted_basis(
+        M, lambda r1: jnp.maximum(rank_rtol * r1, NOISE_FACTOR * _EPS * bound))
+    ycols = kept & (jnp.arange(nz) < dim_internal) & feasible
+    E = jnp.where(ycols[None, :], Um, 0.0)
+    return f0, E, ycols, feasible

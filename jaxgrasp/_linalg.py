@@ -2,8 +2,13 @@
 
 Under ``vmap`` over many problems, a LAPACK call on a tiny matrix runs one small factorisation
 after another; the Newton system (n = number of synergies) is solved here with scalar
-operations instead, which XLA vectorises across the batch. (Measured: for the 21 x 21 joint
-system, LAPACK's batched Cholesky is faster than any unrolled version we tried, so it stays.)
+operations instead, which XLA vectorises across the batch.
+
+Nothing here calls LAPACK: on the CPU, jaxlib 0.10.2 deadlocks when programs with LAPACK
+custom calls (Cholesky, QR, SVD) run on two host devices at once, and the configuration
+search runs on every local device. (Measured at batch 1024 on the 2-core CI machine: the
+unrolled 21 x 21 solve costs 7 us against LAPACK's 2.4 us per system, but two devices halve
+the time of everything.)
 """
 
 from __future__ import annotations
@@ -35,3 +40,50 @@ def spd_solve(H, g, rel_shift=1e-13):
     for i in reversed(range(n)):
         x[i] = (z[i] - sum(L[p][i] * x[p] for p in range(i + 1, n))) / L[i][i]
     return jnp.stack(x)
+
+
+def spd_solve_many(A, B):
+    """Solve ``A X = B`` for a symmetric positive definite A (n, n) and B (n, m).
+
+    Gaussian elimination without pivoting (stable for SPD matrices), one rank-1 update of
+    the whole matrix per column, then back substitution: array operations that XLA fuses
+    and vectorises across a vmapped batch.
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    for j in range(n):
+        c = jnp.where(rows > j, A[:, j] / A[j, j], 0.0)
+        A = A - c[:, None] * A[j][None, :]
+        B = B - c[:, None] * B[j][None, :]
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = B[i]
+        for p in range(i + 1, n):
+            acc = acc - A[i, p] * x[p]
+        x[i] = acc / A[i, i]
+    return jnp.stack(x)
+
+
+def thin_qr(A):
+    """``A = Q R`` for a tall A (m, n), m >= n: classical Gram-Schmidt, orthogonalised twice.
+
+    Twice is enough (Giraud, Langou, Rozloznik 2005): Q is orthonormal to working precision
+    whenever A has full rank numerically. A zero column gives a zero column of Q and a zero
+    pivot of R (R is then singular).
+    """
+    m, n = A.shape
+    qs, rs = [], []
+    for j in range(n):
+        v = A[:, j]
+        r = jnp.zeros(n, A.dtype)
+        for _ in range(2):
+            if qs:
+                Qj = jnp.stack(qs, 1)
+                h = Qj.T @ v
+                v = v - Qj @ h
+                r = r.at[:j].add(h)
+        nv = jnp.sqrt(jnp.sum(v * v))
+        ok = nv > 0
+        qs.append(jnp.where(ok, v / jnp.where(ok, nv, 1.0), 0.0))
+        rs.append(r.at[j].set(nv))
+    return jnp.stack(qs, 1), jnp.stack(rs, 1)

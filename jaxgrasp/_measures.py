@@ -9,9 +9,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+try:
+    from jax import shard_map
+except ImportError:  # older JAX
+    from jax.experimental.shard_map import shard_map
 
 from jaxgrasp import _config  # noqa: F401
-from jaxgrasp._forces import configuration_maps
+from jaxgrasp._cost import least_terms
+from jaxgrasp._forces import configuration_maps, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
 from jaxgrasp._params import QualityParams
@@ -41,7 +49,9 @@ class QualityResult:
       decrement: ``delta^2 / (2 V)`` at the optimum, the relative optimality gap estimate.
       grad_norm: |dV/dy| at the optimum.
       n_configurations: configurations searched (1 for PCR).
-      n_feasible: of which feasible (rank 6).
+      n_solved: of which solved; the others have fewer than six force components
+        (infeasible) or a lower bound on V above the best V found (they cannot be better).
+      n_feasible: solved and feasible (rank 6).
       n_unconverged: feasible configurations whose solve did not converge. The PGR keeps
         status CONVERGED only if none of them could reach the best value (see
         ``GAP_SAFETY``); otherwise it is UNCONVERGED_CANDIDATES.
@@ -57,6 +67,7 @@ class QualityResult:
     decrement: jax.Array
     grad_norm: jax.Array
     n_configurations: jax.Array
+    n_solved: jax.Array
     n_feasible: jax.Array
     n_unconverged: jax.Array
 
@@ -80,6 +91,7 @@ class _Prepared:
     kc: jax.Array  # (nc, 3, 3)
     nu: jax.Array  # (nc, 3, 3)
     mask: jax.Array  # (nc, 3, 3)
+    tables: jax.Array  # (nc, 2, width): state_tables
     mu: jax.Array  # (nc,)
     fmin: jax.Array
     fmax: jax.Array
@@ -101,6 +113,7 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str) -> _Prepared:
     return _Prepared(
         G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
         KqS=grasp.Kq @ grasp.S, w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
+        tables=state_tables(G.reshape(6, nc, 3), grasp.J.reshape(nc, 3, nq), B, kc, mask),
         mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax), k=per(params.k),
         normals=grasp.normals, bad=bad,
     )
@@ -112,8 +125,10 @@ def _setup(pre: _Prepared, states, rank_rtol: float):
     i = jnp.arange(nc)
     s = states - 1
     B, kc, nu, mask = pre.B[i, s], pre.kc[i, s], pre.nu[i, s], pre.mask[i, s]
+    onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
+    tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
     f0, E, ycols, feasible = configuration_maps(
-        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, rank_rtol
+        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, tables, rank_rtol
     )
     pb = Problem(f0=f0, E=E, ycols=ycols, nu=nu, active=states != DETACHED,
                  attached=states == ATTACHED, mu=pre.mu, fmin=pre.fmin, fmax=pre.fmax, k=pre.k)
@@ -152,7 +167,7 @@ def _solve_many(pre: _Prepared, states, params: QualityParams):
     return jax.vmap(lambda p, b, f, r: _finalize(pre, p, b, f, r))(pb, B, feasible, res)
 
 
-def _result(sol, states, n_conf, n_feas, n_unconv, in_doubt=None) -> QualityResult:
+def _result(sol, states, n_conf, n_solved, n_feas, n_unconv, in_doubt=None) -> QualityResult:
     status = sol["status"]
     if in_doubt is None:
         in_doubt = n_unconv > 0
@@ -161,8 +176,8 @@ def _result(sol, states, n_conf, n_feas, n_unconv, in_doubt=None) -> QualityResu
     return QualityResult(
         value=sol["value"], states=states, lam=sol["lam"], y=sol["y"], cost=sol["cost"],
         status=status, n_steps=sol["n_steps"], decrement=sol["decrement"],
-        grad_norm=sol["grad_norm"], n_configurations=n_conf, n_feasible=n_feas,
-        n_unconverged=n_unconv,
+        grad_norm=sol["grad_norm"], n_configurations=n_conf, n_solved=n_solved,
+        n_feasible=n_feas, n_unconverged=n_unconv,
     )
 
 
@@ -179,33 +194,122 @@ def _upper_estimate(sol):
     return jnp.where(ok, sol["value"] / jnp.where(ok, room, 1.0), jnp.inf)
 
 
-def _search(pre, params, gen, count, chunk):
-    """Best configuration among ``gen(index)``, index in [0, count), in chunks on device.
+def _bounds(pre: _Prepared):
+    """Per contact, the least barrier terms attached and sliding (see :func:`least_terms`)."""
+    return least_terms(pre.mu, pre.fmin, pre.fmax, pre.k)
 
-    Returns the best index, the number of feasible candidates, the number of feasible
-    candidates whose solve did not converge, and the largest value those could still reach.
+
+def _screen(states, least_att, least_sl):
+    """Whether a configuration can be feasible (>= 6 force components) and its V bound."""
+    att = states == ATTACHED
+    sl = states == SLIDING
+    possible = 3 * jnp.sum(att) + jnp.sum(sl) >= 6
+    lb = (jnp.sum(jnp.where(att, least_att, 0.0)) + jnp.sum(jnp.where(sl, least_sl, 0.0)))
+    return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
+
+
+def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
+    """Search the candidates ``gen(index)``, index in [0, count), whose V bound is in ``band``.
+
+    Part ``part`` of ``n_parts`` takes the indices ``part + n_parts * j``. Candidates are
+    screened in blocks of ``4 chunk`` indices: one with fewer than six force components is
+    infeasible, one whose lower bound on V (:func:`_screen`) lies outside ``band = (lo, hi)``
+    belongs to another sweep and, with ``prune``, one whose bound exceeds the best V found so
+    far cannot be better; none of them is solved. The survivors fill a buffer of ``chunk``
+    indices that is solved in one compacted Newton batch. ``found`` (a dict as returned) is
+    the search so far; ties keep the lowest index (the enumeration order).
+
+    Returns a dict of the best value and index, the candidates solved, the feasible ones
+    among them, those whose solve did not converge, and the largest value those could
+    still reach.
     """
-    n_chunks = (count + chunk - 1) // chunk
+    block = 4 * chunk
+    n_mine = (count - part + n_parts - 1) // n_parts
+    least_att, least_sl = _bounds(pre)
+    idle = jnp.full(pre.mu.shape, DETACHED, jnp.int32)  # padding: no force, nothing to solve
+    slots = jnp.arange(chunk)
 
-    def body(c, carry):
-        best_v, best_i, n_feas, n_bad, bad_ub = carry
-        idx = c * chunk + jnp.arange(chunk, dtype=jnp.int64)
-        valid = idx < count
-        states = jax.vmap(gen)(jnp.where(valid, idx, 0))
-        sol = _solve_many(pre, states, params)
-        v = jnp.where(valid, sol["value"], -jnp.inf)
-        j = jnp.argmax(v)
-        better = v[j] > best_v
-        unconv = valid & sol["feasible"] & ~sol["good"]
-        n_feas = n_feas + jnp.sum(valid & sol["feasible"])
-        n_bad = n_bad + jnp.sum(unconv)
-        bad_ub = jnp.maximum(bad_ub, jnp.max(jnp.where(unconv, _upper_estimate(sol), -jnp.inf)))
-        return (jnp.where(better, v[j], best_v), jnp.where(better, idx[j], best_i), n_feas,
-                n_bad, bad_ub)
+    def v_limit(best_v):
+        return jnp.where(best_v > 0, 1.0 / best_v, jnp.inf) if prune else jnp.inf
 
-    init = (jnp.array(-jnp.inf), jnp.int64(0), jnp.int64(0), jnp.int64(0), jnp.array(-jnp.inf))
-    best_v, best_i, n_feas, n_bad, bad_ub = lax.fori_loop(0, n_chunks, body, init)
-    return best_i, n_feas, n_bad, bad_ub >= best_v
+    def fill(cursor, limit):
+        """The next ``chunk`` survivors from ``cursor`` on: (indices, how many, cursor)."""
+        def cond(f):
+            return (f[1] < chunk) & (f[2] < n_mine)
+
+        def body(f):
+            buf, n, cur = f
+            pos = cur + jnp.arange(block, dtype=jnp.int64)
+            valid = pos < n_mine
+            idx = part + n_parts * jnp.where(valid, pos, 0)
+            possible, lb = jax.vmap(lambda st: _screen(gen(st), least_att, least_sl))(idx)
+            keep = valid & possible & (lb >= band[0]) & (lb < band[1]) & ~(lb > limit)
+            order = jnp.argsort(~keep, stable=True)[:chunk]
+            k = jnp.sum(keep)
+            room = chunk - n
+            put = slots < jnp.minimum(k, room)
+            buf = buf.at[jnp.where(put, n + slots, chunk)].set(idx[order], mode="drop")
+            cur = jnp.where(k > room, pos[order[jnp.maximum(room - 1, 0)]] + 1, cur + block)
+            return buf, n + jnp.minimum(k, room), cur
+
+        return lax.while_loop(cond, body, (jnp.zeros(chunk, jnp.int64), jnp.int64(0), cursor))
+
+    def cond(c):
+        # past the end, or everything left in the band is bounded above the best V
+        return (c["cursor"] < n_mine) & (band[0] <= v_limit(c["best_v"]))
+
+    def body(c):
+        idx, n, cursor = fill(c["cursor"], v_limit(c["best_v"]))
+        taken = slots < n
+        states = jax.vmap(gen)(jnp.where(taken, idx, 0))
+        sol = _solve_many(pre, jnp.where(taken[:, None], states, idle), params)
+        v = jnp.where(taken, sol["value"], -jnp.inf)
+        j = jnp.argmax(v)  # the first of the chunk's best: the lowest index
+        better = (v[j] > c["best_v"]) | ((v[j] == c["best_v"]) & (idx[j] < c["best_i"]))
+        unconv = taken & sol["feasible"] & ~sol["good"]
+        return dict(
+            cursor=cursor,
+            best_v=jnp.where(better, v[j], c["best_v"]),
+            best_i=jnp.where(better, idx[j], c["best_i"]),
+            n_solved=c["n_solved"] + n,
+            n_feas=c["n_feas"] + jnp.sum(taken & sol["feasible"]),
+            n_bad=c["n_bad"] + jnp.sum(unconv),
+            bad_ub=jnp.maximum(c["bad_ub"],
+                               jnp.max(jnp.where(unconv, _upper_estimate(sol), -jnp.inf))),
+        )
+
+    out = lax.while_loop(cond, body, dict(found, cursor=jnp.int64(0)))
+    del out["cursor"]
+    return out
+
+
+def _nothing_found():
+    zero = jnp.int64(0)
+    return dict(best_v=jnp.array(-jnp.inf), best_i=jnp.iinfo(jnp.int64).max, n_solved=zero,
+                n_feas=zero, n_bad=zero, bad_ub=jnp.array(-jnp.inf))
+
+
+#: sweeps of the exact search, in increasing order of the V bound: the best configurations
+#: have low bounds, so the early sweeps find a best V that prunes most of the later ones
+N_BANDS = 4
+
+
+def _bands(pre):
+    """Edges of the bound bands: evenly spaced between the least and the largest bound."""
+    least_att, least_sl = _bounds(pre)
+    inner = jnp.linspace(jnp.min(least_sl), jnp.max(least_att), N_BANDS + 1)[1:-1]
+    return jnp.concatenate([jnp.array([-jnp.inf]), inner, jnp.array([jnp.inf])])
+
+
+def _merge(parts):
+    """Combine the :func:`_search` results of the parts (leading axis): best value, then the
+    first index; counts add up."""
+    v, i = parts["best_v"], parts["best_i"]
+    top = jnp.max(v)
+    first = jnp.min(jnp.where(v == top, i, jnp.iinfo(jnp.int64).max))
+    return dict(best_v=top, best_i=first, n_solved=jnp.sum(parts["n_solved"]),
+                n_feas=jnp.sum(parts["n_feas"]), n_bad=jnp.sum(parts["n_bad"]),
+                bad_ub=jnp.max(parts["bad_ub"]))
 
 
 def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
@@ -228,21 +332,62 @@ def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
     return ~sliding
 
 
-def _pgr_one(grasp, params, convention, chunk, table, free):
-    """Best configuration of one grasp: ``table`` rows if given, else 3^m over ``free``."""
-    nc = grasp.nc
-    pre = _prepare(grasp, params, convention)
-    fixed = jnp.full((nc,), SLIDING, jnp.int32)
+def _generator(nc, table, free):
+    """``(gen, count)``: the candidates of a search, ``table`` rows or 3^m over ``free``."""
     if table is not None:
-        gen = lambda i: table[i]  # noqa: E731
-        count = jnp.int64(table.shape[0])
+        return (lambda i: table[i]), jnp.int64(table.shape[0])
+    fixed = jnp.full((nc,), SLIDING, jnp.int32)
+    count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
+    return (lambda i: decode_free(i, free, fixed)), count
+
+
+def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
+    """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
+
+    The sweeps (bands of the V bound) run one after the other; in each, every device
+    searches its share of the candidates from the best found so far, and the devices'
+    results are merged between sweeps.
+    """
+    nc = grasp.points.shape[-2]
+    n = grasp.points.shape[0]
+    found = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), _nothing_found())
+
+    def sweep(b, found, d, n_parts):
+        def one(g, p, f, fd):
+            pre = _prepare(g, p, convention)
+            gen, count = _generator(nc, table, f)
+            edges = _bands(pre)
+            return _search(pre, p, gen, count, chunk, prune, d, n_parts,
+                           (edges[b], edges[b + 1]), fd)
+        return jax.vmap(one)(grasp, params, free, found)
+
+    if n_dev == 1:
+        def step(b, found):
+            return sweep(b, found, 0, 1)
     else:
-        gen = lambda i: decode_free(i, free, fixed)  # noqa: E731
-        count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
-    best_i, n_feas, n_bad, in_doubt = _search(pre, params, gen, count, chunk)
-    states = gen(best_i)
-    sol = _solve(pre, states, params)
-    return _result(sol, states, count, n_feas, n_bad, in_doubt)
+        mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("d",))
+
+        def step(b, found):
+            sharded = shard_map(
+                lambda d, fd: jax.tree_util.tree_map(lambda x: x[None],
+                                                     sweep(b, fd, d[0], n_dev)),
+                mesh=mesh, in_specs=(P("d"), P()), out_specs=P("d"), check_vma=False)
+            counts = ("n_solved", "n_feas", "n_bad")
+            fresh = dict(found, **{k: jnp.zeros_like(found[k]) for k in counts})
+            merged = jax.vmap(_merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh))
+            return dict(merged, **{k: found[k] + merged[k] for k in counts})
+
+    found = lax.fori_loop(0, N_BANDS, step, found)
+
+    def finish(g, p, f, fd):
+        pre = _prepare(g, p, convention)
+        gen, count = _generator(nc, table, f)
+        states = gen(jnp.where(fd["n_solved"] > 0, fd["best_i"], 0))
+        sol = _solve(pre, states, p)
+        return _result(sol, states, count, fd["n_solved"], fd["n_feas"], fd["n_bad"],
+                       fd["bad_ub"] >= fd["best_v"])
+
+    return jax.vmap(finish)(grasp, params, free, found)
 
 
 def _flatten(grasp: Grasp, params: QualityParams):
@@ -263,7 +408,7 @@ def _unflatten(res: QualityResult, batch):
 def _single_result(sol, states) -> QualityResult:
     """The result of one solved configuration."""
     feasible = sol["feasible"].astype(jnp.int64)
-    return _result(sol, states, jnp.int64(1), feasible,
+    return _result(sol, states, jnp.int64(1), jnp.int64(1), feasible,
                    (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
 
 
@@ -298,16 +443,26 @@ def _all_attached(flat: Grasp):
     return jnp.full(flat.points.shape[:2], ATTACHED, jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
-def _pgr_table(grasp, params, table, convention, chunk):
-    return jax.vmap(lambda g, p: _pgr_one(g, p, convention, chunk, table, None))(grasp, params)
+@functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
+def _pgr_table(grasp, params, table, convention, chunk, prune, n_dev):
+    free = jnp.zeros(grasp.points.shape[:2], bool)
+    return _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
-def _pgr_enumerate(grasp, params, free, convention, chunk):
+@functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
+def _pgr_enumerate(grasp, params, free, convention, chunk, prune, n_dev):
     # exact (all free) and H1 (free mask from the PCR forces) share this compiled search
-    return jax.vmap(lambda g, p, f: _pgr_one(g, p, convention, chunk, None, f))(
-        grasp, params, free)
+    return _pgr_batch(grasp, params, convention, chunk, None, free, prune, n_dev)
+
+
+def _n_devices(devices):
+    available = len(jax.local_devices())
+    if devices is None:
+        return available
+    if int(devices) != devices or not 1 <= devices <= available:
+        raise ValueError(f"devices: expected an integer in [1, {available}] (the local "
+                         f"devices), got {devices!r}")
+    return int(devices)
 
 
 def _check_common(grasp, params, convention):
@@ -380,6 +535,8 @@ def pgr(
     convention: str = "paper",
     chunk: int = 1024,
     allow_large: bool = False,
+    prune: bool = True,
+    devices: int | None = None,
 ):
     """Return the Potential Grasp Robustness: the best PCR over contact-state configurations.
 
@@ -400,6 +557,9 @@ def pgr(
         ``eta_deg`` of the normal).
       chunk: configurations solved per vmapped batch.
       allow_large: permit exact enumeration above ``EXACT_NC_LIMIT`` contacts.
+      prune: skip the configurations whose lower bound on V shows they cannot beat the best
+        found so far (exact: the result is the same; ``n_solved`` counts what was solved).
+      devices: how many local devices share the candidates (default: all of them).
 
     Returns:
       A :class:`QualityResult` of the best configuration.
@@ -428,11 +588,13 @@ def pgr(
         raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    n_dev = _n_devices(devices)
     flat, fparams, batch = _flatten(grasp, params)
     n = flat.points.shape[0]
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, int(h)))
-        res = _pgr_table(flat, fparams, table, convention, min(int(chunk), table.shape[0]))
+        res = _pgr_table(flat, fparams, table, convention, min(int(chunk), table.shape[0]),
+                         bool(prune), n_dev)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
@@ -440,7 +602,8 @@ def pgr(
             pcr_res = _quality_batched(flat, fparams, _all_attached(flat), convention, 1024)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
-        res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc))
+        res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc),
+                             bool(prune), n_dev)
     return _unflatten(res, batch)
 
 

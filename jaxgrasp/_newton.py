@@ -154,25 +154,12 @@ def init_state(pb: Problem, rtol) -> _State:
     return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))
 
 
-def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
-    """Continue the Newton iteration until it stops or ``state.step == max_steps``.
-
-    Each step evaluates V at ``y + t dy`` for ``t = tscale * 4^(3 - j)``, j < 8 (64, 16, 4,
-    1, 1/4, ... times the scale) at once and takes, among the t that satisfy Armijo's
-    condition, the one with the lowest V. Near a minimum that is the Newton step t = 1
-    (quadratic convergence); where the infimum lies far away along a flat direction (a
-    hopeless configuration whose barrier terms decay like 1/sigma^2) the long steps turn
-    Newton's slow linear approach into a fast one. ``tscale`` (at most 1) shrinks by 4^8 after
-    a step where no trial decreased V (y is then unchanged) and grows back by 4 after a
-    success; the line search has STALLED when it falls below 1e-18.
-    """
+def _stepper(pb: Problem, rtol):
+    """The Newton step ``state -> state`` of one problem (see :func:`run`)."""
     value, full, direction, status_of = _functions(pb, rtol)
     mult = _SHRINK ** (jnp.arange(_N_TRIALS, dtype=pb.f0.dtype) - _N_LONG)
 
-    def cond(st: _State):
-        return (st.status == _RUNNING) & (st.step < max_steps)
-
-    def body(st: _State):
+    def step(st: _State) -> _State:
         ts = st.tscale * mult
         trial = jax.vmap(lambda t: value(st.y + t * st.dy))(ts)
         ok = trial <= st.V - _ARMIJO * ts * st.dec2
@@ -188,7 +175,27 @@ def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
         status = jnp.where((status == _RUNNING) & (tscale < _MIN_SCALE), Status.STALLED, status)
         return _State(y, V, g, dy, dec2, tscale, st.step + 1, status.astype(jnp.int32))
 
-    return lax.while_loop(cond, body, state)
+    return step
+
+
+def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
+    """Continue the Newton iteration until it stops or ``state.step == max_steps``.
+
+    Each step evaluates V at ``y + t dy`` for ``t = tscale * 4^(N_LONG - j)``, j < N_TRIALS
+    (16, 4, 1, 1/4, ... times the scale) at once and takes, among the t that satisfy Armijo's
+    condition, the one with the lowest V. Near a minimum that is the Newton step t = 1
+    (quadratic convergence); where the infimum lies far away along a flat direction (a
+    hopeless configuration whose barrier terms decay like 1/sigma^2) the long steps turn
+    Newton's slow linear approach into a fast one. ``tscale`` (at most 1) shrinks by
+    4^N_TRIALS after a step where no trial decreased V (y is then unchanged) and grows back
+    by 4 after a success; the line search has STALLED when it falls below 1e-18.
+    """
+    step = _stepper(pb, rtol)
+
+    def cond(st: _State):
+        return (st.status == _RUNNING) & (st.step < max_steps)
+
+    return lax.while_loop(cond, step, state)
 
 
 def finish(state: _State) -> NewtonResult:
@@ -205,40 +212,61 @@ def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
     return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
 
 
-def minimize_batch(pb: Problem, *, rtol, max_steps, schedule=((1, 8), (8, 16), (64, None)),
-                   min_batch=64):
-    """Minimise a batch of problems (leading axis), compacting the slow ones.
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=64):
+    """Minimise a batch of problems (leading axis n) with a refilled pool of Newton slots.
 
     A vmapped while loop runs until its slowest member stops, and a few problems need many
-    more steps than the median (5 on the paradigmatic grasps). ``schedule`` lists stages
-    ``(divisor, steps)``: in each stage the problems still running are gathered
-    ``max(n // divisor, min_batch)`` at a time and continued up to ``steps`` total steps
-    (None: max_steps); below ``min_batch`` a while-loop iteration costs more in overhead
-    than it saves. The result is the same as running each problem alone; only the schedule
-    differs.
+    more steps than the median (4 steps median, 41 at most over the 531,441 configurations of
+    the 12-contact grasp). Here ``pool`` slots (default ``max(n // 8, min_pool)``) each take
+    one Newton step per iteration; a slot whose problem stopped writes it back and takes the
+    next pending problem, so nearly every step computed is useful. The result is the same as
+    running each problem alone; only the order of the work differs.
     """
     n = pb.f0.shape[0]
     states = jax.vmap(lambda p: init_state(p, rtol))(pb)
+    R = min(n, max(min_pool, n // 8) if pool is None else pool)
+    if R == n:
+        return finish(jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(pb, states))
+    step = jax.vmap(lambda p, s: _stepper(p, rtol)(s))
 
-    def pending(st, limit):
-        return (st.status == _RUNNING) & (st.step < limit)
+    def stopped(st):
+        return (st.status != _RUNNING) | (st.step >= max_steps)
 
-    for divisor, steps in schedule:
-        limit = max_steps if steps is None else min(steps, max_steps)
-        R = min(n, max(min_batch, n // divisor))
-        if R == n:
-            states = jax.vmap(lambda p, s: run(p, s, rtol, limit))(pb, states)
-            continue
+    def cond(carry):
+        return jnp.any(carry[1])
 
-        def cond(st, limit=limit):
-            return jnp.any(pending(st, limit))
+    def body(carry):
+        idx, live, slot_pb, slot_st, nxt, n_pending, states = carry
+        slot_st = step(slot_pb, slot_st)
+        out = live & stopped(slot_st)
+        # write the stopped problems back (index n: dropped)
+        states = jax.tree_util.tree_map(
+            lambda x, u: x.at[jnp.where(out, idx, n)].set(u, mode="drop"), states, slot_st)
+        # refill the free slots with the next pending problems, in order
+        free = out | ~live
+        new = nxt + jnp.cumsum(free) - 1
+        take = free & (new < n_pending)
+        idx = jnp.where(free, jnp.where(take, new, n), idx)
+        live = jnp.where(free, take, live)
+        src = jnp.minimum(idx, n - 1)
+        pick = lambda a, b: jnp.where(  # noqa: E731
+            take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+        slot_pb = jax.tree_util.tree_map(pick, slot_pb, _take(pb, src))
+        slot_st = jax.tree_util.tree_map(pick, slot_st, _take(states, src))
+        nxt = jnp.minimum(nxt + jnp.sum(free), n_pending)
+        return idx, live, slot_pb, slot_st, nxt, n_pending, states
 
-        def body(st, limit=limit, R=R):
-            order = jnp.argsort(~pending(st, limit), stable=True)[:R]
-            sub_pb = jax.tree_util.tree_map(lambda x: x[order], pb)
-            sub_st = jax.tree_util.tree_map(lambda x: x[order], st)
-            sub_st = jax.vmap(lambda p, s: run(p, s, rtol, limit))(sub_pb, sub_st)
-            return jax.tree_util.tree_map(lambda x, u: x.at[order].set(u), st, sub_st)
-
-        states = lax.while_loop(cond, body, states)
-    return finish(states)
+    # the queue: pending problems first (those stopped at their start never enter a slot)
+    order = jnp.argsort(stopped(states), stable=True)
+    n_pending = jnp.sum(~stopped(states))
+    pb, sto = _take(pb, order), _take(states, order)
+    idx = jnp.arange(R)
+    live = idx < n_pending
+    carry = (jnp.where(live, idx, n), live, _take(pb, idx), _take(sto, idx),
+             jnp.minimum(n_pending, R), n_pending, sto)
+    sto = lax.while_loop(cond, body, carry)[-1]
+    return finish(_take(sto, jnp.argsort(order)))
