@@ -14,6 +14,7 @@ the time of everything.)
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
 def spd_solve(H, g, rel_shift=1e-13):
@@ -45,23 +46,32 @@ def spd_solve(H, g, rel_shift=1e-13):
 def spd_solve_many(A, B):
     """Solve ``A X = B`` for a symmetric positive definite A (n, n) and B (n, m).
 
-    Gaussian elimination without pivoting (stable for SPD matrices), one rank-1 update of
-    the whole matrix per column, then back substitution: array operations that XLA fuses
-    and vectorises across a vmapped batch.
+    Gaussian elimination without pivoting (stable for SPD matrices): one rank-1 update of
+    the whole matrix per column, then back substitution, both as ``fori_loop`` s over the
+    columns of whole-array operations, which XLA vectorises across a vmapped batch and
+    compiles once (an unrolled version took twice as long to compile, no faster to run).
     """
     n = A.shape[-1]
     rows = jnp.arange(n)
-    for j in range(n):
-        c = jnp.where(rows > j, A[:, j] / A[j, j], 0.0)
-        A = A - c[:, None] * A[j][None, :]
-        B = B - c[:, None] * B[j][None, :]
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = B[i]
-        for p in range(i + 1, n):
-            acc = acc - A[i, p] * x[p]
-        x[i] = acc / A[i, i]
-    return jnp.stack(x)
+
+    def eliminate(j, AB):
+        A, B = AB
+        piv = lax.dynamic_index_in_dim(A, j, 0, keepdims=False)  # row j
+        c = jnp.where(rows > j, lax.dynamic_index_in_dim(A, j, 1, keepdims=False) / piv[j], 0.0)
+        rb = lax.dynamic_index_in_dim(B, j, 0, keepdims=False)
+        return A - c[:, None] * piv[None, :], B - c[:, None] * rb[None, :]
+
+    A, B = lax.fori_loop(0, n, eliminate, (A, B))
+    d = jnp.diagonal(A)
+
+    def substitute(k, X):
+        i = n - 1 - k
+        row = lax.dynamic_index_in_dim(A, i, 0, keepdims=False)
+        acc = lax.dynamic_index_in_dim(B, i, 0, keepdims=False) - jnp.where(
+            rows > i, row, 0.0) @ X
+        return lax.dynamic_update_index_in_dim(X, acc / d[i], i, 0)
+
+    return lax.fori_loop(0, n, substitute, jnp.zeros_like(B))
 
 
 def thin_qr(A):

@@ -421,8 +421,7 @@ def _quality_many(grasp, params, states, convention):
     return jax.vmap(_single_result)(sol, states)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
-def _quality_batched(grasp, params, states, convention, chunk):
+def _chunked(grasp, params, states, convention, chunk):
     """:func:`_quality_many` in chunks of ``chunk`` grasps (``lax.map`` over chunks)."""
     n = grasp.points.shape[0]
     if n <= chunk:
@@ -437,6 +436,30 @@ def _quality_batched(grasp, params, states, convention, chunk):
     xs = jax.tree_util.tree_map(split, (grasp, params, states))
     out = lax.map(lambda gps: _quality_many(*gps, convention), xs)
     return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n], out)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "chunk", "n_dev"))
+def _quality_batched(grasp, params, states, convention, chunk, n_dev=1):
+    """One configuration per grasp for a batch of grasps, split over ``n_dev`` devices."""
+    n = grasp.points.shape[0]
+    n_dev = min(n_dev, n)
+    if n_dev == 1:
+        return _chunked(grasp, params, states, convention, chunk)
+    per = -(-n // n_dev)
+    pad = per * n_dev - n
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
+        return x.reshape((n_dev, per) + x.shape[1:])
+
+    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("d",))
+    sharded = shard_map(
+        lambda g, p, st: jax.tree_util.tree_map(
+            lambda x: x[None], _chunked(*jax.tree_util.tree_map(lambda x: x[0], (g, p, st)),
+                                        convention, min(chunk, per))),
+        mesh=mesh, in_specs=P("d"), out_specs=P("d"), check_vma=False)
+    out = sharded(*jax.tree_util.tree_map(split, (grasp, params, states)))
+    return jax.tree_util.tree_map(lambda x: x.reshape((n_dev * per,) + x.shape[2:])[:n], out)
 
 
 def _all_attached(flat: Grasp):
@@ -495,7 +518,7 @@ def _check_param_values(params: QualityParams):
 
 
 def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper",
-        chunk: int = 1024):
+        chunk: int = 1024, devices: int | None = None):
     """Return the Potential Contact Robustness: every contact attached (Eq. (12)).
 
     ``PCR = 1 / min_y V(-G_K^R w + E y)``, 0 when ``K^(1/2) G^T`` has rank < 6.
@@ -505,6 +528,7 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
       params: QualityParams (default mu 0.8, fmin 1, fmax 30, k 1e-3).
       convention: "paper" or "syngrasp" (only matters for stiffness that is not isotropic).
       chunk: grasps per compacted Newton batch when the grasp is batched.
+      devices: how many local devices share a batch of grasps (default: all of them).
 
     Returns:
       A :class:`QualityResult` (batched like the grasp).
@@ -522,7 +546,7 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch = _flatten(grasp, params)
     return _unflatten(_quality_batched(flat, fparams, _all_attached(flat), convention,
-                                       int(chunk)), batch)
+                                       int(chunk), _n_devices(devices)), batch)
 
 
 def pgr(
@@ -599,7 +623,8 @@ def pgr(
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            pcr_res = _quality_batched(flat, fparams, _all_attached(flat), convention, 1024)
+            pcr_res = _quality_batched(flat, fparams, _all_attached(flat), convention, 1024,
+                                       n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
         res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc),
@@ -618,7 +643,8 @@ def _check_states(states, grasp: Grasp):
 
 
 def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
-                          convention: str = "paper", chunk: int = 1024) -> QualityResult:
+                          convention: str = "paper", chunk: int = 1024,
+                          devices: int | None = None) -> QualityResult:
     """Return the quality ``1 / min_y V`` of one contact-state configuration.
 
     Args:
@@ -627,6 +653,7 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
       params: QualityParams.
       convention: "paper" or "syngrasp".
       chunk: grasps per compacted Newton batch when the grasp is batched.
+      devices: how many local devices share a batch of grasps (default: all of them).
 
     Example:
       >>> import jaxgrasp
@@ -642,7 +669,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch = _flatten(grasp, params)
     n = flat.points.shape[0]
-    res = _quality_batched(flat, fparams, states.reshape(n, grasp.nc), convention, int(chunk))
+    res = _quality_batched(flat, fparams, states.reshape(n, grasp.nc), convention, int(chunk),
+                           _n_devices(devices))
     return _unflatten(res, batch)
 
 

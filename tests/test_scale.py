@@ -42,8 +42,9 @@ def test_large_vmapped_batch_does_not_hang():
     assert out.stdout.startswith("ok")
 
 
-def test_xla_flag_is_set():
+def test_xla_flags_are_set():
     assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
+    assert "--xla_force_host_platform_device_count=" in os.environ["XLA_FLAGS"]
 
 
 def test_chunked_equals_unchunked(hand):
@@ -54,8 +55,8 @@ def test_chunked_equals_unchunked(hand):
     a = jaxgrasp.pcr(gb, chunk=4)
     b = jaxgrasp.pcr(gb, chunk=16)
     np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-10)
-    ex_small = jaxgrasp.pgr(g, method="exact", chunk=7)
-    ex_big = jaxgrasp.pgr(g, method="exact", chunk=81)
+    ex_small = jaxgrasp.pgr(g, method="exact", chunk=7, prune=False)
+    ex_big = jaxgrasp.pgr(g, method="exact", chunk=81, prune=False)
     np.testing.assert_allclose(float(ex_small.value), float(ex_big.value), rtol=1e-10)
     assert ex_small.states.tolist() == ex_big.states.tolist()
     assert int(ex_small.n_feasible) == int(ex_big.n_feasible)

@@ -1,0 +1,129 @@
+"""The exact search: bound pruning is exact, devices agree, no LAPACK in the engine."""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxgrasp
+from jaxgrasp import _measures
+from jaxgrasp._linalg import spd_solve_many, thin_qr
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _all_states(nc):
+    idx = np.arange(3**nc)
+    return np.stack([(idx // 3 ** (nc - 1 - j)) % 3 + 1 for j in range(nc)], 1)
+
+
+@pytest.mark.parametrize("convention", ["paper", "syngrasp"])
+def test_pruning_is_exact_and_counts_are_true(ref_grasps, convention):
+    g = ref_grasps[5]
+    nc = 5
+    pruned = jaxgrasp.pgr(g, convention=convention)
+    full = jaxgrasp.pgr(g, convention=convention, prune=False)
+    assert pruned.states.tolist() == full.states.tolist()
+    np.testing.assert_allclose(float(pruned.value), float(full.value), rtol=1e-12)
+    # every configuration, one by one
+    st = _all_states(nc)
+    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(st),) + x.shape), g)
+    each = jaxgrasp.configuration_quality(gb, st, convention=convention)
+    v = np.asarray(each.value)
+    assert float(full.value) == pytest.approx(v.max(), rel=1e-12)
+    assert full.states.tolist() == st[np.argmax(v)].tolist()  # ties: the first in permn order
+    n_comp = 3 * (st == 1).sum(1) + (st == 2).sum(1)
+    assert int(full.n_solved) == int((n_comp >= 6).sum())
+    assert int(full.n_feasible) == int((np.asarray(each.status) != jaxgrasp.Status.INFEASIBLE)
+                                       .sum())
+    assert int(pruned.n_solved) <= int(full.n_solved)
+
+
+def test_bound_is_below_every_optimum(ref_grasps):
+    g = ref_grasps[5]
+    st = _all_states(5)
+    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(st),) + x.shape), g)
+    params = jaxgrasp.QualityParams(mu=0.5, fmin=0.5, fmax=20.0)
+    each = jaxgrasp.configuration_quality(gb, st, params, convention="syngrasp")
+    pre = _measures._prepare(g, _measures._flatten(g, params)[1].replace(
+        mu=jnp.full(5, 0.5), fmin=jnp.full(5, 0.5), fmax=jnp.full(5, 20.0),
+        k=jnp.full(5, 1e-3)), "syngrasp")
+    att, sl = _measures._bounds(pre)
+    possible, lb = jax.vmap(lambda s: _measures._screen(s, att, sl))(jnp.asarray(st))
+    feasible = np.asarray(each.status) != jaxgrasp.Status.INFEASIBLE
+    assert not np.any(feasible & ~np.asarray(possible))  # the component count never lies
+    cost = np.asarray(each.cost)[feasible]
+    assert np.all(cost >= np.asarray(lb)[feasible])
+    assert np.min(cost / np.asarray(lb)[feasible]) < 1.5  # and the bound is not vacuous
+
+
+def test_linalg_kernels_match_numpy():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(36, 6))
+    Q, R = thin_qr(jnp.asarray(A))
+    np.testing.assert_allclose(np.asarray(Q) @ np.asarray(R), A, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(Q).T @ np.asarray(Q), np.eye(6), atol=1e-14)
+    assert np.allclose(np.tril(np.asarray(R), -1), 0)
+    C = rng.normal(size=(40, 21))
+    S = C.T @ C + np.eye(21)
+    b = rng.normal(size=(21, 3))
+    np.testing.assert_allclose(np.asarray(spd_solve_many(jnp.asarray(S), jnp.asarray(b))),
+                               np.linalg.solve(S, b), rtol=1e-10, atol=1e-12)
+
+
+def test_engine_calls_no_lapack(ref_grasps):
+    """Two host devices running LAPACK custom calls at once deadlock on jaxlib 0.10.2."""
+    g = ref_grasps[4]
+    flat, fp, _ = _measures._flatten(g, jaxgrasp.QualityParams())
+    free = jnp.ones((1, 4), bool)
+    texts = [
+        _measures._pgr_enumerate.lower(flat, fp, free, "paper", 81, True, 1).as_text(),
+        _measures._quality_batched.lower(flat, fp, _measures._all_attached(flat), "paper",
+                                         8, 1).as_text(),
+    ]
+    for text in texts:
+        assert "lapack" not in text.lower()
+
+
+_DEVICES = r"""
+import jax, jax.numpy as jnp, numpy as np
+import jaxgrasp
+from jaxgrasp import hands
+assert len(jax.local_devices()) == 2, jax.local_devices()
+h = hands.paradigmatic()
+g = h.grasp(hands.reference_contacts(5))
+for method in ("exact", "h1", "h2"):
+    for conv in ("paper", "syngrasp"):
+        a = jaxgrasp.pgr(g, method=method, convention=conv, devices=1)
+        b = jaxgrasp.pgr(g, method=method, convention=conv, devices=2)
+        assert a.states.tolist() == b.states.tolist(), (method, conv)
+        assert float(a.value) == float(b.value), (method, conv, float(a.value), float(b.value))
+        assert int(a.status) == int(b.status) == 0
+n = 5
+gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
+a = jaxgrasp.pgr(gb, devices=1)
+b = jaxgrasp.pgr(gb, devices=2)
+assert np.array_equal(np.asarray(a.states), np.asarray(b.states))
+assert np.array_equal(np.asarray(a.value), np.asarray(b.value))
+a = jaxgrasp.pcr(gb, devices=1, chunk=2)
+b = jaxgrasp.pcr(gb, devices=2, chunk=2)
+assert np.array_equal(np.asarray(a.value), np.asarray(b.value))
+assert np.array_equal(np.asarray(a.lam), np.asarray(b.lam))
+print("ok")
+"""
+
+
+def test_two_host_devices_agree_with_one():
+    """Candidates and grasp batches shard over two CPU devices; results are identical."""
+    env = dict(os.environ, JAXGRASP_CPU_DEVICES="2")
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", _DEVICES], capture_output=True, text=True,
+                         timeout=900, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
