@@ -5,7 +5,8 @@ Usage (from the repository root):
     python benchmarks/run.py            # the suite (nc up to 12; --nc 15 adds the full PGR)
     python benchmarks/run.py --quick    # a smoke run at tiny sizes
 
-Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png} and machine.md.
+Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png}, ideas.{md,csv} (the
+exact search with bound pruning and device sharding switched off and on) and machine.md.
 Times exclude compilation (reported separately: first call minus the median of the runs);
 each time is the median of --repeats runs. The SciPy baseline is SynGrasp's algorithm
 (per-configuration Nelder-Mead, TolX = TolFun = 1e-3, y0 = 0.5) on the same model, timed on
@@ -90,13 +91,15 @@ def pgr_scaling(ncs, repeats, scipy_sample, out):
         g = hand.grasp(hands.reference_contacts(nc))
         row = dict(nc=nc, configurations=3**nc)
         for method in ("exact", "h1", "h2"):
-            reps = repeats if (method != "exact" or nc <= 10) else 1
+            reps = repeats if (method != "exact" or nc <= 12) else 1
             r, t, tc = timed(lambda m=method: jaxgrasp.pgr(g, method=m, convention="syngrasp"),
                              reps)
             row[f"{method}_s"] = t
             row[f"{method}_compile_s"] = tc
             row[f"{method}_value"] = float(r.value)
             row[f"{method}_status"] = jaxgrasp.Status(int(r.status)).name
+            if method == "exact":
+                row["exact_solved"] = int(r.n_solved)
         row["exact_us_per_config"] = row["exact_s"] / 3**nc * 1e6
         if scipy_sample:
             dt, rel = scipy_per_config(g, scipy_sample)
@@ -108,6 +111,27 @@ def pgr_scaling(ncs, repeats, scipy_sample, out):
         print(row, flush=True)
     write(rows, out / "pgr_scaling")
     plot_scaling(rows, out / "pgr_scaling.png")
+    return rows
+
+
+def ideas(nc, repeats, out):
+    """Exact PGR with the search's ideas switched off and on, side by side in one run."""
+    g = hands.paradigmatic().grasp(hands.reference_contacts(nc))
+    n_dev = len(jax.local_devices())
+    rows = []
+    for devices in sorted({1, n_dev}):
+        for prune in (False, True):
+            r, t, tc = timed(lambda: jaxgrasp.pgr(g, convention="syngrasp", prune=prune,
+                                                  devices=devices), repeats)
+            rows.append(dict(nc=nc, devices=devices, prune=prune, seconds=t, compile_s=tc,
+                             solved=int(r.n_solved), value=float(r.value),
+                             states="".join(map(str, r.states.tolist())),
+                             status=jaxgrasp.Status(int(r.status)).name))
+            print(rows[-1], flush=True)
+    base = rows[0]["seconds"]
+    for row in rows:
+        row["speedup"] = base / row["seconds"]
+    write(rows, out / "ideas")
     return rows
 
 
@@ -199,6 +223,7 @@ def main(argv=None):
         ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12], [1, 10, 100, 1000, 10000, 100000]
     (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
     pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
+    ideas(4 if args.quick else 12, args.repeats, args.out)
     pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
 
 

@@ -235,7 +235,8 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
     def fill(cursor, limit):
         """The next ``chunk`` survivors from ``cursor`` on: (indices, how many, cursor)."""
         def cond(f):
-            return (f[1] < chunk) & (f[2] < n_mine)
+            # stop when full, past the end, or when the whole band is bounded above the best
+            return (f[1] < chunk) & (f[2] < n_mine) & (band[0] <= limit)
 
         def body(f):
             buf, n, cur = f
@@ -255,11 +256,10 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
         return lax.while_loop(cond, body, (jnp.zeros(chunk, jnp.int64), jnp.int64(0), cursor))
 
     def cond(c):
-        # past the end, or everything left in the band is bounded above the best V
-        return (c["cursor"] < n_mine) & (band[0] <= v_limit(c["best_v"]))
+        return c["n"] > 0
 
     def body(c):
-        idx, n, cursor = fill(c["cursor"], v_limit(c["best_v"]))
+        idx, n = c["idx"], c["n"]
         taken = slots < n
         states = jax.vmap(gen)(jnp.where(taken, idx, 0))
         sol = _solve_many(pre, jnp.where(taken[:, None], states, idle), params)
@@ -267,9 +267,10 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
         j = jnp.argmax(v)  # the first of the chunk's best: the lowest index
         better = (v[j] > c["best_v"]) | ((v[j] == c["best_v"]) & (idx[j] < c["best_i"]))
         unconv = taken & sol["feasible"] & ~sol["good"]
+        best_v = jnp.where(better, v[j], c["best_v"])
+        nxt, n_nxt, cursor = fill(c["cursor"], v_limit(best_v))
         return dict(
-            cursor=cursor,
-            best_v=jnp.where(better, v[j], c["best_v"]),
+            idx=nxt, n=n_nxt, cursor=cursor, best_v=best_v,
             best_i=jnp.where(better, idx[j], c["best_i"]),
             n_solved=c["n_solved"] + n,
             n_feas=c["n_feas"] + jnp.sum(taken & sol["feasible"]),
@@ -278,9 +279,9 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
                                jnp.max(jnp.where(unconv, _upper_estimate(sol), -jnp.inf))),
         )
 
-    out = lax.while_loop(cond, body, dict(found, cursor=jnp.int64(0)))
-    del out["cursor"]
-    return out
+    idx, n, cursor = fill(jnp.int64(0), v_limit(found["best_v"]))
+    out = lax.while_loop(cond, body, dict(found, idx=idx, n=n, cursor=cursor))
+    return {k: out[k] for k in found}
 
 
 def _nothing_found():
@@ -294,10 +295,14 @@ def _nothing_found():
 N_BANDS = 4
 
 
-def _bands(pre):
-    """Edges of the bound bands: evenly spaced between the least and the largest bound."""
+def _bands(pre, count, block):
+    """Edges of the bound bands: evenly spaced between the least and the largest bound.
+
+    A search of at most one block of candidates gets one band (all of them at once).
+    """
     least_att, least_sl = _bounds(pre)
     inner = jnp.linspace(jnp.min(least_sl), jnp.max(least_att), N_BANDS + 1)[1:-1]
+    inner = jnp.where(count > block, inner, jnp.inf)
     return jnp.concatenate([jnp.array([-jnp.inf]), inner, jnp.array([jnp.inf])])
 
 
@@ -356,7 +361,7 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
         def one(g, p, f, fd):
             pre = _prepare(g, p, convention)
             gen, count = _generator(nc, table, f)
-            edges = _bands(pre)
+            edges = _bands(pre, count, 4 * chunk)
             return _search(pre, p, gen, count, chunk, prune, d, n_parts,
                            (edges[b], edges[b + 1]), fd)
         return jax.vmap(one)(grasp, params, free, found)

@@ -82,12 +82,17 @@ def test_engine_calls_no_lapack(ref_grasps):
     flat, fp, _ = _measures._flatten(g, jaxgrasp.QualityParams())
     free = jnp.ones((1, 4), bool)
     texts = [
-        _measures._pgr_enumerate.lower(flat, fp, free, "paper", 81, True, 1).as_text(),
-        _measures._quality_batched.lower(flat, fp, _measures._all_attached(flat), "paper",
-                                         8, 1).as_text(),
+        str(jax.make_jaxpr(lambda: _measures._pgr_enumerate(
+            flat, fp, free, convention="paper", chunk=81, prune=True, n_dev=1))()),
+        str(jax.make_jaxpr(lambda: _measures._quality_batched(
+            flat, fp, _measures._all_attached(flat), convention="paper", chunk=8, n_dev=1))()),
     ]
+    lapack = ("cholesky", "qr", "geqrf", "householder_product", "svd", "eigh", "lu",
+              "triangular_solve", "schur")
     for text in texts:
-        assert "lapack" not in text.lower()
+        assert "while" in text  # the whole search is in the traced program
+        for name in lapack:
+            assert f" {name}[" not in text and f" {name} " not in text, name
 
 
 _DEVICES = r"""
