@@ -4,6 +4,7 @@ Usage (from the repository root):
 
     python benchmarks/run.py            # the suite (nc up to 12; --nc 15 adds the full PGR)
     python benchmarks/run.py --quick    # a smoke run at tiny sizes
+    python benchmarks/run.py --nc 15 --only pgr_scaling --out benchmarks/results/nc15
 
 Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png}, ideas.{md,csv} (the
 exact search with bound pruning and device sharding switched off and on) and machine.md.
@@ -215,6 +216,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scipy-sample", type=int, default=20)
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
+    ap.add_argument("--only", nargs="+", choices=("pgr_scaling", "ideas", "pcr_throughput"),
+                    help="run only these parts of the suite")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.quick:
@@ -222,9 +225,13 @@ def main(argv=None):
     else:
         ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12], [1, 10, 100, 1000, 10000, 100000]
     (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
-    pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
-    ideas(4 if args.quick else 12, args.repeats, args.out)
-    pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
+    parts = args.only or ("pgr_scaling", "ideas", "pcr_throughput")
+    if "pgr_scaling" in parts:
+        pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
+    if "ideas" in parts:
+        ideas(4 if args.quick else 12, args.repeats, args.out)
+    if "pcr_throughput" in parts:
+        pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
 
 
 if __name__ == "__main__":

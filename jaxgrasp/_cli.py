@@ -36,7 +36,7 @@ def _demo(args) -> int:
             rows.append(dict(
                 nc=nc, measure=name, value=float(r.value), states=np.asarray(r.states).tolist(),
                 status=jaxgrasp.Status(int(r.status)).name, configurations=int(r.n_configurations),
-                feasible=int(r.n_feasible), seconds=dt,
+                solved=int(r.n_solved), feasible=int(r.n_feasible), seconds=dt,
             ))
     if args.json:
         json.dump(rows, sys.stdout, indent=1)
@@ -46,13 +46,16 @@ def _demo(args) -> int:
               f"mu={args.mu}, fmin={args.fmin}, fmax={args.fmax}, k={args.k}, "
               f"convention={args.convention}")
         print(f"{'nc':>3}  {'measure':<14} {'value':>14}  {'best states':<20} {'status':<10} "
-              f"{'configs':>8} {'feasible':>8} {'time [s]':>9}")
+              f"{'configs':>8} {'solved':>8} {'feasible':>8} {'time [s]':>9}")
         for r in rows:
             st = "".join(str(s) for s in r["states"])
             print(f"{r['nc']:>3}  {r['measure']:<14} {r['value']:>14.6g}  {st:<20} "
-                  f"{r['status']:<10} {r['configurations']:>8} {r['feasible']:>8} "
+                  f"{r['status']:<10} {r['configurations']:>8} {r['solved']:>8} "
+                  f"{r['feasible']:>8} "
                   f"{r['seconds']:>9.2f}")
-        print("states: 1 attached, 2 sliding, 3 detached; time includes compilation")
+        print("states: 1 attached, 2 sliding, 3 detached; solved: the configurations the "
+              "search had to solve (the others are infeasible by counting or bounded below "
+              "the best); feasible: of those; time includes compilation")
     return EXIT_OK if all(r["status"] in ("CONVERGED", "INFEASIBLE") for r in rows) \
         else EXIT_UNCONVERGED
 

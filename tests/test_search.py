@@ -92,7 +92,9 @@ def test_engine_calls_no_lapack(ref_grasps):
     for text in texts:
         assert "while" in text  # the whole search is in the traced program
         for name in lapack:
-            assert f" {name}[" not in text and f" {name} " not in text, name
+            # a primitive is applied as "outputs = name[params] args" (variables may be
+            # called qr too, but never follow "= ")
+            assert f"= {name}[" not in text and f"= {name} " not in text, name
 
 
 _DEVICES = r"""
