@@ -51,6 +51,14 @@ def machine() -> str:
             f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}")
 
 
+def peak_rss_gb() -> float:
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return float("nan")
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # Linux: kB
+
+
 def timed(fn, repeats):
     t0 = time.perf_counter()
     out = fn()
@@ -102,6 +110,7 @@ def pgr_scaling(ncs, repeats, scipy_sample, out):
             if method == "exact":
                 row["exact_solved"] = int(r.n_solved)
         row["exact_us_per_config"] = row["exact_s"] / 3**nc * 1e6
+        row["peak_rss_gb"] = peak_rss_gb()  # of the process so far
         if scipy_sample:
             dt, rel = scipy_per_config(g, scipy_sample)
             row["scipy_s_per_config"] = dt

@@ -115,7 +115,8 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
       w: (6,) external wrench.
       B: (nc, 3, 3) selection basis of the configuration (world axis, component).
       kc: (nc, 3) stiffness of each component (0 where unused). mask: (nc, 3) used components.
-      tables: the configuration's sum of :func:`state_tables` rows.
+      tables: the configuration's sum of :func:`state_tables` rows, or None to form the
+        products from G_C and J_C.
       rank_rtol: relative rank tolerance.
 
     Returns:
@@ -131,7 +132,12 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
     Gc = jnp.einsum("aik,ikl->ail", G_blocks, B).reshape(6, 3 * nc)
     sk = jnp.sqrt(jnp.where(mask, kc, 0.0)).reshape(3 * nc)
     n_comp = jnp.sum(mask)
-    GKJ, JKJ = unpack_tables(tables, nq)
+    if tables is None:
+        Jc = jnp.einsum("ikl,ikq->ilq", B, J_blocks).reshape(3 * nc, nq)
+        KJ = (sk * sk)[:, None] * Jc
+        GKJ, JKJ = Gc @ KJ, Jc.T @ KJ
+    else:
+        GKJ, JKJ = unpack_tables(tables, nq)
 
     # K^(1/2) G_C^T = Q R (Householder): Q spans range(K^(1/2) G_C^T) when R is regular
     A = sk[:, None] * Gc.T  # (3nc, 6)

@@ -91,7 +91,7 @@ class _Prepared:
     kc: jax.Array  # (nc, 3, 3)
     nu: jax.Array  # (nc, 3, 3)
     mask: jax.Array  # (nc, 3, 3)
-    tables: jax.Array  # (nc, 2, width): state_tables
+    tables: jax.Array | None  # (nc, 2, width): state_tables
     mu: jax.Array  # (nc,)
     fmin: jax.Array
     fmax: jax.Array
@@ -100,7 +100,10 @@ class _Prepared:
     bad: jax.Array  # bool: non-finite input
 
 
-def _prepare(grasp: Grasp, params: QualityParams, convention: str) -> _Prepared:
+def _prepare(grasp: Grasp, params: QualityParams, convention: str,
+             tables: bool = True) -> _Prepared:
+    """What all configurations of a grasp share; ``tables``: the per-state product tables
+    (worth it for a search over many configurations, not for one configuration)."""
     nc, nq = grasp.nc, grasp.nq
     G = grasp_matrix(grasp.points, grasp.center)
     B, kc, nu, mask = selection_bases(
@@ -113,7 +116,8 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str) -> _Prepared:
     return _Prepared(
         G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
         KqS=grasp.Kq @ grasp.S, w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
-        tables=state_tables(G.reshape(6, nc, 3), grasp.J.reshape(nc, 3, nq), B, kc, mask),
+        tables=(state_tables(G.reshape(6, nc, 3), grasp.J.reshape(nc, 3, nq), B, kc, mask)
+                if tables else None),
         mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax), k=per(params.k),
         normals=grasp.normals, bad=bad,
     )
@@ -125,8 +129,10 @@ def _setup(pre: _Prepared, states, rank_rtol: float):
     i = jnp.arange(nc)
     s = states - 1
     B, kc, nu, mask = pre.B[i, s], pre.kc[i, s], pre.nu[i, s], pre.mask[i, s]
-    onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
-    tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
+    tables = None
+    if pre.tables is not None:
+        onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
+        tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
     f0, E, ycols, feasible = configuration_maps(
         pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, tables, rank_rtol
     )
@@ -419,7 +425,7 @@ def _single_result(sol, states) -> QualityResult:
 
 def _quality_many(grasp, params, states, convention):
     """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
-    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(grasp, params)
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=False))(grasp, params)
     pb, B, feasible = jax.vmap(lambda pr, st: _setup(pr, st, params.rank_rtol))(pre, states)
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
@@ -681,7 +687,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
 
 @functools.partial(jax.jit, static_argnames=("convention", "rank_rtol"))
 def _basis_one(grasp, states, convention, rank_rtol):
-    pb, _, feasible = _setup(_prepare(grasp, QualityParams(), convention), states, rank_rtol)
+    pb, _, feasible = _setup(_prepare(grasp, QualityParams(), convention, tables=False),
+                             states, rank_rtol)
     return pb.f0, pb.E, pb.ycols, feasible
 
 
