@@ -9,10 +9,11 @@ For a configuration with selection basis B (world force = B f) and component sti
   ``Pq = (I - G_K^R G_C) K J_C`` and Y invertible (Prattichizzo, Malvezzi, Bicchi, RSS 2010;
   Pozzi et al. 2017, Eq. (5)-(6)). The controllable internal forces are range(P) = range(Pq X S).
 
-Everything is computed from the SVD ``K^(1/2) G_C^T = U Sigma V^T``: the projector is
-``(I - G_K^R G_C) K = K^(1/2) (I - U U^T) K^(1/2)`` and ``G_K^R = K^(1/2) U Sigma^-1 V^T``, so no
-explicit inverse is formed and rounding noise stays near 1e-15 (SynGrasp's explicit inverse
-leaves noise near 1e-8 that it counts as extra directions; see the reference README).
+Everything is computed from the thin QR ``K^(1/2) G_C^T = Q R`` (Gram-Schmidt, twice): the
+projector is ``(I - G_K^R G_C) K = K^(1/2) (I - Q Q^T) K^(1/2)`` and ``G_K^R w = K^(1/2) Q R^-T
+w``, so no explicit inverse is formed and rounding noise stays near 1e-15 (SynGrasp's explicit
+inverse leaves noise near 1e-8 that it counts as extra directions; see the reference README).
+No LAPACK routine is called (see ``_linalg``).
 """
 
 from __future__ import annotations

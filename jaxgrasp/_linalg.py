@@ -6,9 +6,9 @@ operations instead, which XLA vectorises across the batch.
 
 Nothing here calls LAPACK: on the CPU, jaxlib 0.10.2 deadlocks when programs with LAPACK
 custom calls (Cholesky, QR, SVD) run on two host devices at once, and the configuration
-search runs on every local device. (Measured at batch 1024 on the 2-core CI machine: the
-unrolled 21 x 21 solve costs 7 us against LAPACK's 2.4 us per system, but two devices halve
-the time of everything.)
+search runs on every local device. (Measured at batch 1024 on the 2-core CI machine: an
+unrolled 21 x 21 solve costs 7 us against LAPACK's 2.4 us per system, but two devices make
+everything 1.8x faster.)
 """
 
 from __future__ import annotations
