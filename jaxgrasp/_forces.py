@@ -28,11 +28,6 @@ _EPS = jnp.finfo(jnp.float64).eps
 NOISE_FACTOR = 1e3
 
 
-def _safe_div(x, y):
-    ok = y != 0
-    return jnp.where(ok, x / jnp.where(ok, y, 1.0), 0.0)
-
-
 def state_tables(G_blocks, J_blocks, B, kc, mask):
     """Per contact and state, its share of ``G_C K J_C`` and ``J_C^T K J_C``.
 
@@ -140,7 +135,7 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
     else:
         GKJ, JKJ = unpack_tables(tables, nq)
 
-    # K^(1/2) G_C^T = Q R (Householder): Q spans range(K^(1/2) G_C^T) when R is regular
+    # K^(1/2) G_C^T = Q R (Gram-Schmidt): Q spans range(K^(1/2) G_C^T) when R is regular
     A = sk[:, None] * Gc.T  # (3nc, 6)
     if 3 * nc < 6:  # too few components: R would not be square (and rank 6 is impossible)
         Q, R = thin_qr(jnp.pad(A, ((0, 6 - 3 * nc), (0, 0))))
@@ -154,7 +149,7 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
     feasible = (n_comp >= 6) & jnp.isfinite(kappa) & (kappa * rank_rtol < 1.0)
     Rinv = jnp.where(feasible, Rinv, 0.0)
 
-    # G_K^R w = K^(1/2) Q R^-T w ; (I - U U^T) K^(1/2) J_C = W with U^T K^(1/2) J_C = R^-T GKJ
+    # G_K^R w = K^(1/2) Q R^-T w ; W = (I - Q Q^T) K^(1/2) J_C with Q^T K^(1/2) J_C = R^-T GKJ
     f0 = -sk * (Q @ (Rinv.T @ w))
     P = Rinv.T @ GKJ  # (6, nq)
     Uq = JKJ - P.T @ P  # W^T W

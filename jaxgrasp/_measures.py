@@ -214,7 +214,7 @@ def _screen(states, least_att, least_sl):
     return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
 
 
-def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
+def _search(pre, bounds, params, gen, count, chunk, prune, part, n_parts, band, found):
     """Search the candidates ``gen(index)``, index in [0, count), whose V bound is in ``band``.
 
     Part ``part`` of ``n_parts`` takes the indices ``part + n_parts * j``. Candidates are
@@ -222,8 +222,9 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
     infeasible, one whose lower bound on V (:func:`_screen`) lies outside ``band = (lo, hi)``
     belongs to another sweep and, with ``prune``, one whose bound exceeds the best V found so
     far cannot be better; none of them is solved. The survivors fill a buffer of ``chunk``
-    indices that is solved in one compacted Newton batch. ``found`` (a dict as returned) is
-    the search so far; ties keep the lowest index (the enumeration order).
+    indices that is solved in one compacted Newton batch. ``bounds`` is :func:`_bounds` of
+    ``pre``; ``found`` (a dict as returned) is the search so far; ties keep the lowest index
+    (the enumeration order).
 
     Returns a dict of the best value and index, the candidates solved, the feasible ones
     among them, those whose solve did not converge, and the largest value those could
@@ -231,7 +232,7 @@ def _search(pre, params, gen, count, chunk, prune, part, n_parts, band, found):
     """
     block = 4 * chunk
     n_mine = (count - part + n_parts - 1) // n_parts
-    least_att, least_sl = _bounds(pre)
+    least_att, least_sl = bounds
     idle = jnp.full(pre.mu.shape, DETACHED, jnp.int32)  # padding: no force, nothing to solve
     slots = jnp.arange(chunk)
 
@@ -301,12 +302,13 @@ def _nothing_found():
 N_BANDS = 4
 
 
-def _bands(pre, count, block):
+def _bands(bounds, count, block):
     """Edges of the bound bands: evenly spaced between the least and the largest bound.
 
-    A search of at most one block of candidates gets one band (all of them at once).
+    ``bounds`` is :func:`_bounds` of the grasp. A search of at most one block of candidates
+    gets one band (all of them at once).
     """
-    least_att, least_sl = _bounds(pre)
+    least_att, least_sl = bounds
     inner = jnp.linspace(jnp.min(least_sl), jnp.max(least_att), N_BANDS + 1)[1:-1]
     inner = jnp.where(count > block, inner, jnp.inf)
     return jnp.concatenate([jnp.array([-jnp.inf]), inner, jnp.array([jnp.inf])])
@@ -363,14 +365,17 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
     n = grasp.points.shape[0]
     found = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), _nothing_found())
 
+    # what the sweeps share, once per grasp
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(grasp, params)
+    bounds = jax.vmap(_bounds)(pre)
+
     def sweep(b, found, d, n_parts):
-        def one(g, p, f, fd):
-            pre = _prepare(g, p, convention)
+        def one(pr, bd, p, f, fd):
             gen, count = _generator(nc, table, f)
-            edges = _bands(pre, count, 4 * chunk)
-            return _search(pre, p, gen, count, chunk, prune, d, n_parts,
+            edges = _bands(bd, count, 4 * chunk)
+            return _search(pr, bd, p, gen, count, chunk, prune, d, n_parts,
                            (edges[b], edges[b + 1]), fd)
-        return jax.vmap(one)(grasp, params, free, found)
+        return jax.vmap(one)(pre, bounds, params, free, found)
 
     if n_dev == 1:
         def step(b, found):
@@ -390,15 +395,14 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
 
     found = lax.fori_loop(0, N_BANDS, step, found)
 
-    def finish(g, p, f, fd):
-        pre = _prepare(g, p, convention)
+    def finish(pr, p, f, fd):
         gen, count = _generator(nc, table, f)
         states = gen(jnp.where(fd["n_solved"] > 0, fd["best_i"], 0))
-        sol = _solve(pre, states, p)
+        sol = _solve(pr, states, p)
         return _result(sol, states, count, fd["n_solved"], fd["n_feas"], fd["n_bad"],
                        fd["bad_ub"] >= fd["best_v"])
 
-    return jax.vmap(finish)(grasp, params, free, found)
+    return jax.vmap(finish)(pre, params, free, found)
 
 
 def _flatten(grasp: Grasp, params: QualityParams):
@@ -432,21 +436,30 @@ def _quality_many(grasp, params, states, convention):
     return jax.vmap(_single_result)(sol, states)
 
 
+def _split(tree, size):
+    """Leading axis n -> (ceil(n / size), size), padded with copies of the first item."""
+    def one(x):
+        n = x.shape[0]
+        parts = -(-n // size)
+        pad = parts * size - n
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
+        return x.reshape((parts, size) + x.shape[1:])
+    return jax.tree_util.tree_map(one, tree)
+
+
+def _unsplit(tree, n):
+    """Inverse of :func:`_split`: the first n items of the flattened two leading axes."""
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tree)
+
+
 def _chunked(grasp, params, states, convention, chunk):
     """:func:`_quality_many` in chunks of ``chunk`` grasps (``lax.map`` over chunks)."""
     n = grasp.points.shape[0]
     if n <= chunk:
         return _quality_many(grasp, params, states, convention)
-    n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
-
-    def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
-        return x.reshape((n_chunks, chunk) + x.shape[1:])
-
-    xs = jax.tree_util.tree_map(split, (grasp, params, states))
-    out = lax.map(lambda gps: _quality_many(*gps, convention), xs)
-    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk,) + x.shape[2:])[:n], out)
+    out = lax.map(lambda gps: _quality_many(*gps, convention),
+                  _split((grasp, params, states), chunk))
+    return _unsplit(out, n)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "chunk", "n_dev"))
@@ -456,21 +469,14 @@ def _quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     n_dev = min(n_dev, n)
     if n_dev == 1:
         return _chunked(grasp, params, states, convention, chunk)
-    per = -(-n // n_dev)
-    pad = per * n_dev - n
-
-    def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
-        return x.reshape((n_dev, per) + x.shape[1:])
-
+    per = -(-n // n_dev)  # grasps per device
     mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("d",))
     sharded = shard_map(
         lambda g, p, st: jax.tree_util.tree_map(
             lambda x: x[None], _chunked(*jax.tree_util.tree_map(lambda x: x[0], (g, p, st)),
                                         convention, min(chunk, per))),
         mesh=mesh, in_specs=P("d"), out_specs=P("d"), check_vma=False)
-    out = sharded(*jax.tree_util.tree_map(split, (grasp, params, states)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((n_dev * per,) + x.shape[2:])[:n], out)
+    return _unsplit(sharded(*_split((grasp, params, states), per)), n)
 
 
 def _all_attached(flat: Grasp):
