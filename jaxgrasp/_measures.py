@@ -21,6 +21,7 @@ from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
 from jaxgrasp._forces import configuration_maps, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
+from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._states import (
@@ -168,7 +169,7 @@ def _solve(pre: _Prepared, states, params: QualityParams):
 
 def _solve_many(pre: _Prepared, states, params: QualityParams):
     """Solve a batch of configurations (n, nc) of one prepared grasp, stragglers compacted."""
-    pb, B, feasible = jax.vmap(lambda st: _setup(pre, st, params.rank_rtol))(states)
+    pb, B, feasible = blocked_vmap(lambda st: _setup(pre, st, params.rank_rtol), states)
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     return jax.vmap(lambda p, b, f, r: _finalize(pre, p, b, f, r))(pb, B, feasible, res)
 
@@ -429,8 +430,11 @@ def _single_result(sol, states) -> QualityResult:
 
 def _quality_many(grasp, params, states, convention):
     """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
-    pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=False))(grasp, params)
-    pb, B, feasible = jax.vmap(lambda pr, st: _setup(pr, st, params.rank_rtol))(pre, states)
+    def setup(g, p, st):
+        pre = _prepare(g, p, convention, tables=False)
+        return (pre,) + _setup(pre, st, params.rank_rtol)
+
+    pre, pb, B, feasible = blocked_vmap(lambda a: setup(*a), (grasp, params, states))
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
     return jax.vmap(_single_result)(sol, states)

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._cost import barrier_cost, contact_terms
 from jaxgrasp._linalg import spd_solve
 
@@ -227,7 +228,7 @@ def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=64):
     running each problem alone; only the order of the work differs.
     """
     n = pb.f0.shape[0]
-    states = jax.vmap(lambda p: init_state(p, rtol))(pb)
+    states = blocked_vmap(lambda p: init_state(p, rtol), pb)
     R = min(n, max(min_pool, n // 8) if pool is None else pool)
     if R == n:
         return finish(jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(pb, states))
