@@ -223,7 +223,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run at tiny sizes")
     ap.add_argument("--nc", type=int, nargs="+", help="contact counts for pgr_scaling")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--scipy-sample", type=int, default=20)
+    ap.add_argument("--scipy-sample", type=int, default=200)
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
     ap.add_argument("--only", nargs="+", choices=("pgr_scaling", "ideas", "pcr_throughput"),
                     help="run only these parts of the suite")

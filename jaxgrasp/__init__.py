@@ -5,11 +5,15 @@ from jaxgrasp._distributed import process_shard
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
 from jaxgrasp._measures import (
     EXACT_NC_LIMIT,
+    SMOOTH_NC_LIMIT,
     QualityResult,
+    SmoothResult,
+    all_configurations,
     configuration_quality,
     internal_force_basis,
     pcr,
     pgr,
+    pgr_smooth,
 )
 from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
@@ -22,7 +26,10 @@ __all__ = [
     "Grasp",
     "QualityParams",
     "QualityResult",
+    "SMOOTH_NC_LIMIT",
+    "SmoothResult",
     "Status",
+    "all_configurations",
     "configuration_quality",
     "contact_frames",
     "grasp_matrix",
@@ -31,5 +38,6 @@ __all__ = [
     "make_grasp",
     "pcr",
     "pgr",
+    "pgr_smooth",
     "process_shard",
 ]

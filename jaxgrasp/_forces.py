@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxgrasp._linalg import spd_solve_many, thin_qr
+from jaxgrasp._linalg import safe_sqrt, spd_solve_many, thin_qr
 
 _EPS = jnp.finfo(jnp.float64).eps
 # a singular value of the internal-force map below NOISE_FACTOR * eps * (a bound of the map's
@@ -87,7 +87,7 @@ def _pivoted_basis(M, tol_of):
     for k in range(n):
         norms = jnp.where(alive, jnp.sum(cols * cols, 0), -1.0)
         j = jnp.argmax(norms)
-        r = jnp.sqrt(jnp.maximum(norms[j], 0.0))
+        r = safe_sqrt(norms[j])
         if tol is None:
             tol = tol_of(r)
         ok = r > tol
@@ -126,7 +126,7 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
     nq = Kq.shape[0]
     nz = KqS.shape[1]
     Gc = jnp.einsum("aik,ikl->ail", G_blocks, B).reshape(6, 3 * nc)
-    sk = jnp.sqrt(jnp.where(mask, kc, 0.0)).reshape(3 * nc)
+    sk = safe_sqrt(jnp.where(mask, kc, 0.0)).reshape(3 * nc)
     n_comp = jnp.sum(mask)
     if tables is None:
         Jc = jnp.einsum("ikl,ikq->ilq", B, J_blocks).reshape(3 * nc, nq)
@@ -142,11 +142,15 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
         Q = Q[: 3 * nc]
     else:
         Q, R = thin_qr(A)
-    Rinv = _tri_inverse_upper(R)
+    # a zero (or denormal) pivot is replaced by 1 so that R^-1 and its derivatives stay
+    # finite; such a configuration is infeasible anyway
+    pivots_ok = jnp.all(jnp.diagonal(R) > 1e-150)
+    Rinv = _tri_inverse_upper(R + jnp.diag(jnp.where(jnp.diagonal(R) > 1e-150, 0.0, 1.0)))
     # rank test on the Frobenius condition number |R|_F |R^-1|_F, which lies between
     # sigma_max / sigma_min and 6 times it (rounding noise of a rank-deficient A gives ~1e16)
-    kappa = jnp.linalg.norm(R) * jnp.linalg.norm(Rinv)  # inf or nan when R is singular
-    feasible = (n_comp >= 6) & jnp.isfinite(kappa) & (kappa * rank_rtol < 1.0)
+    kappa = jnp.linalg.norm(R) * jnp.linalg.norm(Rinv)
+    feasible = ((n_comp >= 6) & pivots_ok & jnp.isfinite(kappa)
+                & (kappa * rank_rtol < 1.0))
     Rinv = jnp.where(feasible, Rinv, 0.0)
 
     # G_K^R w = K^(1/2) Q R^-T w ; W = (I - Q Q^T) K^(1/2) J_C with Q^T K^(1/2) J_C = R^-T GKJ

@@ -17,6 +17,13 @@ import jax.numpy as jnp
 from jax import lax
 
 
+def safe_sqrt(x):
+    """``sqrt(max(x, 0))`` whose derivative at 0 is 0 instead of inf (no NaN tangents or
+    cotangents from a zero that a ``where`` discards later)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
 def spd_solve(H, g, rel_shift=1e-13):
     """Solve ``(H + rho I) x = g`` for a small symmetric PSD H (n, n) and a vector g (n,).
 
@@ -92,7 +99,7 @@ def thin_qr(A):
                 h = Qj.T @ v
                 v = v - Qj @ h
                 r = r.at[:j].add(h)
-        nv = jnp.sqrt(jnp.sum(v * v))
+        nv = safe_sqrt(jnp.sum(v * v))
         ok = nv > 0
         qs.append(jnp.where(ok, v / jnp.where(ok, nv, 1.0), 0.0))
         rs.append(r.at[j].set(nv))

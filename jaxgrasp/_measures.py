@@ -106,14 +106,23 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     """What all configurations of a grasp share; ``tables``: the per-state product tables
     (worth it for a search over many configurations, not for one configuration)."""
     nc, nq = grasp.nc, grasp.nq
-    G = grasp_matrix(grasp.points, grasp.center)
-    B, kc, nu, mask = selection_bases(
-        grasp.normals, contact_frames(grasp.normals), grasp.contact_stiffness, convention
-    )
     per = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (nc,))  # noqa: E731
     leaves = [grasp.points, grasp.normals, grasp.center, grasp.J, grasp.S,
               grasp.contact_stiffness, grasp.Kq, grasp.Kz, grasp.w]
     bad = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    # a non-finite grasp is computed as a harmless stand-in (its result is NaN, status
+    # NONFINITE), so that no NaN reaches the derivatives of anything it shares with others
+    grasp = jax.tree_util.tree_map(
+        lambda x, d: jnp.where(bad, d, x), grasp,
+        Grasp(points=jnp.zeros_like(grasp.points),
+              normals=jnp.zeros_like(grasp.normals).at[:, 2].set(1.0),
+              center=jnp.zeros_like(grasp.center), J=jnp.zeros_like(grasp.J),
+              S=jnp.zeros_like(grasp.S), contact_stiffness=jnp.ones_like(grasp.contact_stiffness),
+              Kq=jnp.eye(nq), Kz=jnp.eye(grasp.Kz.shape[-1]), w=jnp.zeros_like(grasp.w)))
+    G = grasp_matrix(grasp.points, grasp.center)
+    B, kc, nu, mask = selection_bases(
+        grasp.normals, contact_frames(grasp.normals), grasp.contact_stiffness, convention
+    )
     return _Prepared(
         G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
         KqS=grasp.Kq @ grasp.S, w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
@@ -148,7 +157,7 @@ def _finalize(pre: _Prepared, pb: Problem, B, feasible, res):
     status = jnp.where(pre.bad, Status.NONFINITE,
                        jnp.where(feasible, res.status, Status.INFEASIBLE)).astype(jnp.int32)
     good = feasible & (status == Status.CONVERGED)
-    value = jnp.where(feasible, 1.0 / res.value, 0.0)
+    value = jnp.where(feasible, 1.0 / jnp.where(feasible, res.value, 1.0), 0.0)
     value = jnp.where(pre.bad, jnp.nan, value)
     f = (pb.f0 + pb.E @ res.y).reshape(nc, 3)
     lam = jnp.einsum("ikl,il->ik", B, f).reshape(3 * nc)
@@ -366,8 +375,10 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
     n = grasp.points.shape[0]
     found = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,)), _nothing_found())
 
-    # what the sweeps share, once per grasp
-    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(grasp, params)
+    # what the sweeps share, once per grasp; the search itself is not differentiated (the
+    # gradient of PGR is that of its best configuration, the states held fixed)
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(
+        *lax.stop_gradient((grasp, params)))
     bounds = jax.vmap(_bounds)(pre)
 
     def sweep(b, found, d, n_parts):
@@ -396,14 +407,14 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
 
     found = lax.fori_loop(0, N_BANDS, step, found)
 
-    def finish(pr, p, f, fd):
+    def finish(g, p, f, fd):
         gen, count = _generator(nc, table, f)
         states = gen(jnp.where(fd["n_solved"] > 0, fd["best_i"], 0))
-        sol = _solve(pr, states, p)
+        sol = _solve(_prepare(g, p, convention, tables=False), states, p)
         return _result(sol, states, count, fd["n_solved"], fd["n_feas"], fd["n_bad"],
                        fd["bad_ub"] >= fd["best_v"])
 
-    return jax.vmap(finish)(pre, params, free, found)
+    return jax.vmap(finish)(grasp, params, free, found)
 
 
 def _flatten(grasp: Grasp, params: QualityParams):
@@ -651,6 +662,124 @@ def pgr(
         res = _pgr_enumerate(flat, fparams, free, convention, min(int(chunk), 3**nc),
                              bool(prune), n_dev)
     return _unflatten(res, batch)
+
+
+#: above this many contacts the exact smooth PGR (it solves every one of the 3^nc
+#: configurations, differentiably) needs ``allow_large=True``
+SMOOTH_NC_LIMIT = 10
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SmoothResult:
+    """Result of :func:`pgr_smooth` (leaves carry the grasp's batch axes).
+
+    Attributes:
+      value: ``T log sum_c exp(Q_c / T)`` over the feasible, converged configurations c
+        (0 when there is none); ``max_c Q_c <= value <= max_c Q_c + T log n_used``.
+      max_value: ``max_c Q_c`` over the same configurations: the PGR of the method.
+      n_used: configurations in the sum (feasible and converged).
+      n_unconverged: feasible configurations left out because their solve did not converge
+        (the value is then not the model's; 0 in every test grasp).
+    """
+
+    value: jax.Array
+    max_value: jax.Array
+    n_used: jax.Array
+    n_unconverged: jax.Array
+
+
+def all_configurations(nc: int) -> np.ndarray:
+    """(3^nc, nc) every contact-state configuration, in MATLAB ``permn`` order."""
+    digits = np.indices((3,) * nc).reshape(nc, -1).T
+    return (digits + 1).astype(np.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
+def _smooth_batch(grasp, params, table, temperature, convention, chunk):
+    m, nc = table.shape
+    parts = -(-m // chunk)
+    pad = jnp.full((parts * chunk - m, nc), DETACHED, jnp.int32)  # infeasible: left out
+    blocks = jnp.concatenate([table, pad]).reshape(parts, chunk, nc)
+
+    def one(g, p, T):
+        pre = _prepare(g, p, convention, tables=False)
+
+        @jax.checkpoint  # keep only the chunk's inputs for the backward pass
+        def part(states):
+            sol = _solve_many(pre, states, p)
+            return sol["value"], sol["good"], sol["feasible"] & ~sol["good"]
+
+        q, good, unconv = (x.reshape(-1)[:m] for x in lax.map(part, blocks))
+        used = good & (q > 0)
+        z = jnp.where(used, q / T, -jnp.inf)
+        top = jnp.max(z)
+        any_used = jnp.any(used)
+        top_safe = jnp.where(any_used, top, 0.0)
+        lse = top_safe + jnp.log(jnp.sum(jnp.where(used, jnp.exp(z - top_safe), 0.0)))
+        return SmoothResult(
+            value=jnp.where(any_used, T * lse, 0.0),
+            max_value=jnp.where(any_used, jnp.max(jnp.where(used, q, 0.0)), 0.0),
+            n_used=jnp.sum(used), n_unconverged=jnp.sum(unconv))
+
+    return jax.vmap(one)(grasp, params, temperature)
+
+
+def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature,
+               method: str = "exact", h: int = 3, convention: str = "paper",
+               chunk: int = 1024, allow_large: bool = False) -> SmoothResult:
+    """Return a smooth PGR: a log-sum-exp over the configurations at ``temperature``.
+
+    ``T log sum_c exp(Q_c / T)`` with Q_c the quality of configuration c (every one of the
+    3^nc for ``method="exact"``, the C(nc, h) of H2 for ``"h2"``), over the feasible ones.
+    It lies between the PGR and the PGR + ``T log n``, tends to the PGR as T -> 0, and its
+    gradient is defined everywhere (a softmax-weighted mean of the configurations'
+    gradients; the exact PGR's gradient jumps when its best configuration changes). Every
+    configuration is solved (no pruning), so this is for nc up to about 10.
+
+    Args:
+      grasp: a Grasp, optionally batched. params: QualityParams.
+      temperature: T > 0, in units of the quality (a scalar or one per grasp).
+      method: "exact" or "h2". h: attached contacts of H2.
+      convention: "paper" or "syngrasp". chunk: configurations per vmapped solve.
+      allow_large: permit ``method="exact"`` above ``SMOOTH_NC_LIMIT`` contacts.
+
+    Returns:
+      A :class:`SmoothResult`.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.pgr_smooth(g, temperature=0.1, convention="syngrasp")
+      >>> round(float(r.max_value), 4), bool(r.max_value <= r.value)
+      (31.1311, True)
+    """
+    params = _check_common(grasp, params, convention)
+    nc = grasp.nc
+    if method == "exact":
+        if nc > SMOOTH_NC_LIMIT and not allow_large:
+            raise ValueError(
+                f"method='exact' with nc={nc}: the smooth PGR solves all 3^{nc} = {3**nc:.3g} "
+                f"configurations; above nc={SMOOTH_NC_LIMIT} pass allow_large=True, or use "
+                "method='h2'")
+        table = all_configurations(nc)
+    elif method == "h2":
+        if int(h) != h or not 1 <= h <= nc:
+            raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h!r}")
+        table = h2_configurations(nc, int(h))
+    else:
+        raise ValueError(f"method: expected 'exact' or 'h2', got {method!r}")
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    if not isinstance(temperature, jax.core.Tracer) and not np.all(np.asarray(temperature) > 0):
+        raise ValueError(f"temperature: expected a positive value, got {temperature!r}")
+    flat, fparams, batch = _flatten(grasp, params)
+    n = flat.points.shape[0]
+    T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), batch).reshape(n)
+    res = _smooth_batch(flat, fparams, jnp.asarray(table), T, convention,
+                        min(int(chunk), table.shape[0]))
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
 
 
 def _check_states(states, grasp: Grasp):

@@ -10,15 +10,24 @@ so the iteration converges to the global minimum.
 Convergence criterion: the Newton decrement ``delta^2 = -g^T dy`` estimates twice the gap
 ``V(y) - V*`` near the optimum; a problem is CONVERGED when ``delta^2 / 2 <= newton_rtol * V``
 (relative: V spans 1e-2 ... 1e12).
+
+Derivatives (:func:`minimize`, :func:`minimize_batch` are ``custom_jvp``): the iterations are
+never differentiated. At the optimum ``grad_y V(y*, p) = 0``, so by the implicit function
+theorem ``dy* = -H^-1 (d/dp grad_y V) dp`` (one nz x nz solve with the Hessian H at y*), and
+the optimal value moves by ``dV* = (dV/dp) dp`` (envelope theorem; the ``grad_y V . dy*``
+term vanishes at the optimum and is kept only for consistency). Problems that did not
+converge get zero tangents (their status says so).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxgrasp._batching import blocked_vmap
@@ -208,9 +217,47 @@ def finish(state: _State) -> NewtonResult:
     )
 
 
-def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
-    """Minimise ``V(f0 + E y)`` over y for one problem (unbatched; vmap it)."""
+def _cost(pb: Problem, y):
+    return _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
+                  pb.k)[0](y)
+
+
+def _implicit_tangents(pb: Problem, dpb: Problem, res: NewtonResult):
+    """Tangents of the optimum y* and of V* = V(y*) of one problem (see the module doc)."""
+    y = res.y
+    ok = (res.status == Status.CONVERGED) & jnp.all(jnp.isfinite(y))
+    _, full = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
+                        pb.k)
+    H = full(y)[2] + jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
+    H = jnp.where(ok & jnp.all(jnp.isfinite(H)), H, jnp.eye(H.shape[0], dtype=H.dtype))
+    grad_y = lambda p: jax.grad(_cost, argnums=1)(p, y)  # noqa: E731
+    g_dot = jax.jvp(grad_y, (pb,), (dpb,))[1]
+    y_dot = jnp.where(ok & pb.ycols, -spd_solve(H, g_dot, rel_shift=0.0), 0.0)
+    v_dot = jax.jvp(_cost, (pb, y), (dpb, y_dot))[1]
+    zero = lambda x: (jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.floating)  # noqa: E731
+                      else np.zeros(x.shape, jax.dtypes.float0))
+    dres = jax.tree_util.tree_map(zero, res)
+    return dataclasses.replace(dres, y=y_dot, value=jnp.where(ok, v_dot, 0.0))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _minimize(pb: Problem, rtol, max_steps) -> NewtonResult:
     return finish(run(pb, init_state(pb, rtol), rtol, max_steps))
+
+
+@_minimize.defjvp
+def _minimize_jvp(rtol, max_steps, primals, tangents):
+    (pb,), (dpb,) = primals, tangents
+    res = _minimize(pb, rtol, max_steps)
+    return res, _implicit_tangents(pb, dpb, res)
+
+
+def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
+    """Minimise ``V(f0 + E y)`` over y for one problem (unbatched; vmap it).
+
+    Differentiable in every float field of ``pb`` (implicit function theorem at the optimum).
+    """
+    return _minimize(pb, rtol, max_steps)
 
 
 def _take(tree, idx):
@@ -218,6 +265,13 @@ def _take(tree, idx):
 
 
 def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=64):
+    """Minimise a batch of problems (leading axis n) with a refilled pool of Newton slots;
+    differentiable like :func:`minimize` (see :func:`_minimize_batch`)."""
+    return _minimize_batch(pb, rtol, max_steps, pool, min_pool)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3, 4))
+def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
     """Minimise a batch of problems (leading axis n) with a refilled pool of Newton slots.
 
     A vmapped while loop runs until its slowest member stops, and a few problems need many
@@ -271,3 +325,10 @@ def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=64):
              jnp.minimum(n_pending, R), n_pending, sto)
     sto = lax.while_loop(cond, body, carry)[-1]
     return finish(_take(sto, jnp.argsort(order)))
+
+
+@_minimize_batch.defjvp
+def _minimize_batch_jvp(rtol, max_steps, pool, min_pool, primals, tangents):
+    (pb,), (dpb,) = primals, tangents
+    res = _minimize_batch(pb, rtol, max_steps, pool, min_pool)
+    return res, jax.vmap(_implicit_tangents)(pb, dpb, res)

@@ -159,7 +159,7 @@ class SerialHand:
         """
         if len(contacts) == 0:
             raise ValueError("contacts: expected at least one (finger, link, t)")
-        q = self.q0 if q is None else np.asarray(q, dtype=np.float64)
+        q = jnp.asarray(self.q0 if q is None else q, dtype=jnp.float64)  # may be traced
         if q.shape != (self.nq,):
             raise ValueError(f"q: expected shape ({self.nq},), got {q.shape}")
         points = self.contact_points(q, contacts)
