@@ -17,7 +17,7 @@ from jaxgrasp._measures import (
 )
 from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
-from jaxgrasp import hands
+from jaxgrasp import design, hands
 
 __version__ = "0.1.0"
 
@@ -32,6 +32,7 @@ __all__ = [
     "all_configurations",
     "configuration_quality",
     "contact_frames",
+    "design",
     "grasp_matrix",
     "hands",
     "internal_force_basis",

@@ -1,0 +1,61 @@
+"""Design optimisation (issue 4): the optimiser improves the objective; the notebook runs."""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jaxgrasp
+from jaxgrasp import design, hands
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_synergy_design_improves_pcr_by_a_clear_margin(hand):
+    grasps = [hand.grasp(hands.reference_contacts(4))]
+    r = design.optimize_synergies(hand, grasps, 2, objective="pcr", aggregate="log_mean",
+                                  optimizer=optax.adam(1e-2), steps=6)
+    S = np.asarray(r.params["S"])
+    np.testing.assert_allclose(S.T @ S, np.eye(2), atol=1e-12)  # orthonormal columns
+    assert np.all(S[0] == 0.0)  # the wrist is not driven by synergies
+    # Santello's first 2 synergies leave this grasp at PCR ~5e-11; the design reaches > 1
+    assert r.per_grasp_initial[0] < 1e-9
+    assert r.per_grasp_final[0] > 1.0
+    assert r.final > r.initial + 10.0  # mean log PCR
+    # the reported quality is that of the returned matrix
+    check = jaxgrasp.pcr(grasps[0].replace(S=jnp.asarray(S), Kz=jnp.eye(2)))
+    np.testing.assert_allclose(float(check.value), r.per_grasp_final[0], rtol=1e-12)
+    assert len(r.history) == 7 and r.best >= r.final
+
+
+def test_design_arguments_are_checked(hand):
+    g = hand.grasp(hands.reference_contacts(3))
+    with pytest.raises(ValueError, match="objective"):
+        design.optimize_synergies(hand, [g], 2, objective="volume", steps=1)
+    with pytest.raises(ValueError, match="n_synergies"):
+        design.optimize_synergies(hand, [g], 0, steps=1)
+    with pytest.raises(ValueError, match="init"):
+        design.optimize_synergies(hand, [g], 2, init=np.ones((3, 2)), steps=1)
+    with pytest.raises(ValueError, match="vary"):
+        design.optimize_contacts(hand, hands.reference_contacts(3), vary=("q",), steps=1)
+    with pytest.raises(ValueError, match="grasps"):
+        design.optimize_synergies(hand, [], 2, steps=1)
+
+
+def test_synergy_design_notebook_runs(monkeypatch):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "notebooks"))
+    try:
+        import run_notebook
+    finally:
+        sys.path.pop(0)
+    monkeypatch.setenv("JAXGRASP_NOTEBOOK_SMALL", "1")
+    ns = run_notebook.run(ROOT / "notebooks" / "synergy_design.ipynb")
+    for n, r in ns["results"].items():
+        assert r.final > r.initial, f"n = {n}: no improvement"
+    assert ns["rc"].final > ns["rc"].initial
