@@ -554,6 +554,8 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     """Return the Potential Contact Robustness: every contact attached (Eq. (12)).
 
     ``PCR = 1 / min_y V(-G_K^R w + E y)``, 0 when ``K^(1/2) G^T`` has rank < 6.
+    Differentiable (``jax.grad``, ``jit``, ``vmap``) in every float field of the grasp and
+    the params, by implicit differentiation at the optimum (docs/gradients.md).
 
     Args:
       grasp: a Grasp, optionally with leading batch axes.
@@ -599,6 +601,8 @@ def pgr(
     Each contact is attached (1), sliding with normal force only (2) or detached (3)
     (Pozzi et al. 2017, Sec. III-B, Eq. (13)). Configurations are searched on the device in
     chunks with a running best (ties: the first in MATLAB ``permn`` / ``nchoosek`` order).
+    Under ``jax.grad`` the search is not differentiated: the gradient is that of the best
+    configuration's quality, its states held fixed (see also :func:`pgr_smooth`).
 
     Args:
       grasp: a Grasp, optionally batched.

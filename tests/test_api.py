@@ -6,9 +6,10 @@ import pytest
 import jaxgrasp
 
 PUBLIC = [
-    "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "Status",
-    "configuration_quality", "contact_frames", "grasp_matrix", "hands",
-    "internal_force_basis", "make_grasp", "pcr", "pgr", "process_shard",
+    "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "SMOOTH_NC_LIMIT",
+    "SmoothResult", "Status", "all_configurations", "configuration_quality", "contact_frames",
+    "design", "grasp_matrix", "hands", "internal_force_basis", "make_grasp", "pcr", "pgr",
+    "pgr_smooth", "process_shard",
 ]
 
 
@@ -98,3 +99,21 @@ def test_non_finite_grasp_is_flagged(ref_grasps):
     bad = g.replace(points=g.points.at[0, 0].set(np.nan))
     r = jaxgrasp.pcr(bad)
     assert int(r.status) == jaxgrasp.Status.NONFINITE and np.isnan(float(r.value))
+
+
+def test_smooth_pgr_arguments_are_checked(ref_grasps):
+    g = ref_grasps[3]
+    with pytest.raises(ValueError, match="temperature"):
+        jaxgrasp.pgr_smooth(g, temperature=0.0)
+    with pytest.raises(ValueError, match="method"):
+        jaxgrasp.pgr_smooth(g, temperature=1.0, method="h1")
+    with pytest.raises(ValueError, match="h:"):
+        jaxgrasp.pgr_smooth(g, temperature=1.0, method="h2", h=4)
+    big = jaxgrasp.hands.paradigmatic().grasp(jaxgrasp.hands.reference_contacts(12))
+    with pytest.raises(ValueError, match="allow_large"):
+        jaxgrasp.pgr_smooth(big, temperature=1.0)
+
+
+def test_all_configurations_in_permn_order():
+    c = jaxgrasp.all_configurations(2)
+    assert c.tolist() == [[1, 1], [1, 2], [1, 3], [2, 1], [2, 2], [2, 3], [3, 1], [3, 2], [3, 3]]
