@@ -59,3 +59,20 @@ def test_synergy_design_notebook_runs(monkeypatch):
     for n, r in ns["results"].items():
         assert r.final > r.initial, f"n = {n}: no improvement"
     assert ns["rc"].final > ns["rc"].initial
+
+
+@pytest.mark.parametrize("objective", ["pgr_h2", "pgr_smooth"])
+def test_pgr_objectives_report_the_quality_of_their_matrices(hand, objective):
+    g = hand.grasp(hands.reference_contacts(3))
+    r = design.optimize_synergies(hand, [g], 2, objective=objective, steps=2, temperature=0.5,
+                                  convention="syngrasp")
+    assert np.all(np.isfinite(r.history)) and r.best >= max(r.history[0], r.initial) - 1e-12
+
+    def direct(S):
+        gs = g.replace(S=jnp.asarray(S), Kz=jnp.eye(2))
+        if objective == "pgr_h2":
+            return float(jaxgrasp.pgr(gs, method="h2", convention="syngrasp").value)
+        return float(jaxgrasp.pgr_smooth(gs, temperature=0.5, convention="syngrasp").value)
+
+    np.testing.assert_allclose(r.initial, direct(hand.synergy_matrix(2)), rtol=1e-10)
+    np.testing.assert_allclose(r.final, direct(r.params["S"]), rtol=1e-10)
