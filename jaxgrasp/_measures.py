@@ -377,11 +377,14 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
 
     # what the sweeps share, once per grasp; the search itself is not differentiated (the
     # gradient of PGR is that of its best configuration, the states held fixed)
-    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(
-        *lax.stop_gradient((grasp, params)))
+    sgrasp, sparams = lax.stop_gradient((grasp, params))
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(sgrasp, sparams)
     bounds = jax.vmap(_bounds)(pre)
+    shared = (pre, bounds, sparams, free, table)
 
-    def sweep(b, found, d, n_parts):
+    def sweep(b, found, d, n_parts, shared):
+        pre, bounds, params, free, table = shared
+
         def one(pr, bd, p, f, fd):
             gen, count = _generator(nc, table, f)
             edges = _bands(bd, count, 4 * chunk)
@@ -391,18 +394,20 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, prune, n_dev):
 
     if n_dev == 1:
         def step(b, found):
-            return sweep(b, found, 0, 1)
+            return sweep(b, found, 0, 1, shared)
     else:
         mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("d",))
+        # everything the devices use is an explicit (replicated) input: arrays closed over by
+        # the shard_map body break under an enclosing jit of a derivative
+        sharded = shard_map(
+            lambda d, fd, b, sh: jax.tree_util.tree_map(lambda x: x[None],
+                                                        sweep(b, fd, d[0], n_dev, sh)),
+            mesh=mesh, in_specs=(P("d"), P(), P(), P()), out_specs=P("d"), check_vma=False)
 
         def step(b, found):
-            sharded = shard_map(
-                lambda d, fd: jax.tree_util.tree_map(lambda x: x[None],
-                                                     sweep(b, fd, d[0], n_dev)),
-                mesh=mesh, in_specs=(P("d"), P()), out_specs=P("d"), check_vma=False)
             counts = ("n_solved", "n_feas", "n_bad")
             fresh = dict(found, **{k: jnp.zeros_like(found[k]) for k in counts})
-            merged = jax.vmap(_merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh))
+            merged = jax.vmap(_merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh, b, shared))
             return dict(merged, **{k: found[k] + merged[k] for k in counts})
 
     found = lax.fori_loop(0, N_BANDS, step, found)

@@ -55,3 +55,15 @@ def as_numpy(grasp):
 def pytest_configure(config):
     # warnings are errors (also set in pyproject.toml, repeated so the suite never runs lax)
     config.addinivalue_line("filterwarnings", "error")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module: the gradient and design tests
+    compile many large programs, and one process holding them all grew large enough that an
+    XLA compilation later in the run crashed (segfault in backend_compile, 2-core CI)."""
+    yield
+    jax.clear_caches()
+    import gc
+
+    gc.collect()

@@ -35,7 +35,9 @@ def test_pruning_is_exact_and_counts_are_true(ref_grasps, convention):
     gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(st),) + x.shape), g)
     each = jaxgrasp.configuration_quality(gb, st, convention=convention)
     v = np.asarray(each.value)
-    assert float(full.value) == pytest.approx(v.max(), rel=1e-12)
+    # two separate solves of the best configuration (the PGR solves it again, differentiably,
+    # after the search), each stopped within newton_rtol = 1e-12 of the optimum
+    assert float(full.value) == pytest.approx(v.max(), rel=3e-12)
     assert full.states.tolist() == st[np.argmax(v)].tolist()  # ties: the first in permn order
     n_comp = 3 * (st == 1).sum(1) + (st == 2).sum(1)
     assert int(full.n_solved) == int((n_comp >= 6).sum())
