@@ -120,7 +120,9 @@ gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, 
 a = jaxgrasp.pgr(gb, devices=1)
 b = jaxgrasp.pgr(gb, devices=2)
 assert np.array_equal(np.asarray(a.states), np.asarray(b.states))
-assert np.array_equal(np.asarray(a.value), np.asarray(b.value))
+# the best configurations are re-solved (differentiably) as one batch in programs compiled
+# for 1 and 2 devices: the last bits may differ
+np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-12, atol=0)
 a = jaxgrasp.pcr(gb, devices=1, chunk=2)
 b = jaxgrasp.pcr(gb, devices=2, chunk=2)
 # differently composed batches round differently in the last bits
