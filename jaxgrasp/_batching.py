@@ -1,4 +1,4 @@
-"""Vectorising over a batch in cache-sized blocks."""
+"""Splitting a batch into equal blocks, and vectorising over it in cache-sized blocks."""
 
 from __future__ import annotations
 
@@ -13,21 +13,29 @@ from jax import lax
 BLOCK = 64
 
 
+def split(tree, size):
+    """Leading axis n -> (ceil(n / size), size), padded with copies of the first item."""
+    def one(x):
+        n = x.shape[0]
+        parts = -(-n // size)
+        pad = parts * size - n
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
+        return x.reshape((parts, size) + x.shape[1:])
+    return jax.tree_util.tree_map(one, tree)
+
+
+def unsplit(tree, n):
+    """Inverse of :func:`split`: the first n items of the flattened two leading axes."""
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tree)
+
+
 def blocked_vmap(f, xs, block: int = BLOCK):
     """``vmap(f)(xs)`` computed as a ``lax.map`` over blocks of ``block`` items.
 
     The result is the same as ``vmap(f)(xs)``; a batch that is not a multiple of ``block``
-    is padded with copies of its first item, whose results are dropped.
+    is padded with copies of its first item (:func:`split`), whose results are dropped.
     """
     n = jax.tree_util.tree_leaves(xs)[0].shape[0]
     if n <= block:
         return jax.vmap(f)(xs)
-    parts = -(-n // block)
-    pad = parts * block - n
-
-    def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
-        return x.reshape((parts, block) + x.shape[1:])
-
-    out = lax.map(jax.vmap(f), jax.tree_util.tree_map(split, xs))
-    return jax.tree_util.tree_map(lambda y: y.reshape((-1,) + y.shape[2:])[:n], out)
+    return unsplit(lax.map(jax.vmap(f), split(xs, block)), n)

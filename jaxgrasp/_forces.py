@@ -144,8 +144,9 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
         Q, R = thin_qr(A)
     # a zero (or denormal) pivot is replaced by 1 so that R^-1 and its derivatives stay
     # finite; such a configuration is infeasible anyway
-    pivots_ok = jnp.all(jnp.diagonal(R) > 1e-150)
-    Rinv = _tri_inverse_upper(R + jnp.diag(jnp.where(jnp.diagonal(R) > 1e-150, 0.0, 1.0)))
+    regular = jnp.diagonal(R) > 1e-150
+    pivots_ok = jnp.all(regular)
+    Rinv = _tri_inverse_upper(R + jnp.diag(jnp.where(regular, 0.0, 1.0)))
     # rank test on the Frobenius condition number |R|_F |R^-1|_F, which lies between
     # sigma_max / sigma_min and 6 times it (rounding noise of a rank-deficient A gives ~1e16)
     kappa = jnp.linalg.norm(R) * jnp.linalg.norm(Rinv)

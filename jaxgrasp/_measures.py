@@ -21,7 +21,7 @@ from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
 from jaxgrasp._forces import configuration_maps, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._batching import blocked_vmap
+from jaxgrasp._batching import blocked_vmap, split, unsplit
 from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._states import (
@@ -456,30 +456,14 @@ def _quality_many(grasp, params, states, convention):
     return jax.vmap(_single_result)(sol, states)
 
 
-def _split(tree, size):
-    """Leading axis n -> (ceil(n / size), size), padded with copies of the first item."""
-    def one(x):
-        n = x.shape[0]
-        parts = -(-n // size)
-        pad = parts * size - n
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
-        return x.reshape((parts, size) + x.shape[1:])
-    return jax.tree_util.tree_map(one, tree)
-
-
-def _unsplit(tree, n):
-    """Inverse of :func:`_split`: the first n items of the flattened two leading axes."""
-    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tree)
-
-
 def _chunked(grasp, params, states, convention, chunk):
     """:func:`_quality_many` in chunks of ``chunk`` grasps (``lax.map`` over chunks)."""
     n = grasp.points.shape[0]
     if n <= chunk:
         return _quality_many(grasp, params, states, convention)
     out = lax.map(lambda gps: _quality_many(*gps, convention),
-                  _split((grasp, params, states), chunk))
-    return _unsplit(out, n)
+                  split((grasp, params, states), chunk))
+    return unsplit(out, n)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "chunk", "n_dev"))
@@ -496,7 +480,7 @@ def _quality_batched(grasp, params, states, convention, chunk, n_dev=1):
             lambda x: x[None], _chunked(*jax.tree_util.tree_map(lambda x: x[0], (g, p, st)),
                                         convention, min(chunk, per))),
         mesh=mesh, in_specs=P("d"), out_specs=P("d"), check_vma=False)
-    return _unsplit(sharded(*_split((grasp, params, states), per)), n)
+    return unsplit(sharded(*split((grasp, params, states), per)), n)
 
 
 def _all_attached(flat: Grasp):
