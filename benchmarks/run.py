@@ -11,7 +11,8 @@ exact search with bound pruning and device sharding switched off and on) and mac
 Times exclude compilation (reported separately: first call minus the median of the runs);
 each time is the median of --repeats runs. The SciPy baseline is SynGrasp's algorithm
 (per-configuration Nelder-Mead, TolX = TolFun = 1e-3, y0 = 0.5) on the same model, timed on
-a sample of configurations side by side and extrapolated per configuration.
+a sample of --scipy-sample random configurations (the median of --repeats timings) side by
+side and extrapolated per configuration.
 """
 
 from __future__ import annotations
@@ -73,16 +74,21 @@ def timed(fn, repeats):
     return out, med, max(first - med, 0.0)
 
 
-def scipy_per_config(grasp, n_sample, seed=0):
+def scipy_per_config(grasp, n_sample, seed=0, repeats=1):
+    """SciPy seconds per configuration (median of ``repeats`` timings of the same
+    ``n_sample`` random configurations) and its largest relative difference from ours."""
     import reference_impl as ref
     from conftest import as_numpy
 
     gn = as_numpy(grasp)
     rng = np.random.default_rng(seed)
     configs = rng.integers(1, 4, size=(n_sample, grasp.nc))
-    t0 = time.perf_counter()
-    vals = [ref.syngrasp_nelder_mead(gn, st) for st in configs]
-    dt = (time.perf_counter() - t0) / n_sample
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        vals = [ref.syngrasp_nelder_mead(gn, st) for st in configs]
+        times.append((time.perf_counter() - t0) / n_sample)
+    dt = statistics.median(times)
     ours = jaxgrasp.configuration_quality(
         jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_sample,) + x.shape), grasp),
         configs, convention="syngrasp")
@@ -112,7 +118,7 @@ def pgr_scaling(ncs, repeats, scipy_sample, out):
         row["exact_us_per_config"] = row["exact_s"] / 3**nc * 1e6
         row["peak_rss_gb"] = peak_rss_gb()  # of the process so far
         if scipy_sample:
-            dt, rel = scipy_per_config(g, scipy_sample)
+            dt, rel = scipy_per_config(g, scipy_sample, repeats=repeats)
             row["scipy_s_per_config"] = dt
             row["scipy_exact_extrapolated_s"] = dt * 3**nc
             row["speedup_per_config"] = dt / (row["exact_s"] / 3**nc)

@@ -39,3 +39,12 @@ def blocked_vmap(f, xs, block: int = BLOCK):
     if n <= block:
         return jax.vmap(f)(xs)
     return unsplit(lax.map(jax.vmap(f), split(xs, block)), n)
+
+
+def blocked_map(f, xs, block: int = BLOCK):
+    """Like :func:`blocked_vmap`, for an ``f`` that takes a whole block (leading axis) and
+    returns results with the same leading axis."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if n <= block:
+        return f(xs)
+    return unsplit(lax.map(f, split(xs, block)), n)

@@ -122,9 +122,17 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
       ycols: (nz,) bool, which columns of E are used.
       feasible: bool scalar.
     """
+    A, ctx = maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol)
+    return maps_back(ctx, spd_solve_many(A, KqS), J_blocks, B, rank_rtol)
+
+
+def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
+    """:func:`configuration_maps` up to its joint system: ``(A, ctx)``, where the maps need
+    ``X S = A^-1 Kq S`` (``A`` (nq, nq) symmetric positive definite) and ``ctx`` the rest
+    for :func:`maps_back`. Split so that a batch of configurations can solve its systems
+    together (:func:`jaxgrasp._linalg.spd_solve_many_batched`)."""
     nc = B.shape[0]
     nq = Kq.shape[0]
-    nz = KqS.shape[1]
     Gc = jnp.einsum("aik,ikl->ail", G_blocks, B).reshape(6, 3 * nc)
     sk = safe_sqrt(jnp.where(mask, kc, 0.0)).reshape(3 * nc)
     n_comp = jnp.sum(mask)
@@ -159,7 +167,15 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
     P = Rinv.T @ GKJ  # (6, nq)
     Uq = JKJ - P.T @ P  # W^T W
     Uq = 0.5 * (Uq + Uq.T)
-    XS = spd_solve_many(Uq + Kq, KqS)
+    return Uq + Kq, (sk, n_comp, Q, P, f0, feasible)
+
+
+def maps_back(ctx, XS, J_blocks, B, rank_rtol):
+    """The rest of :func:`configuration_maps` from :func:`maps_front`'s ``ctx`` and
+    ``X S`` (nq, nz)."""
+    sk, n_comp, Q, P, f0, feasible = ctx
+    nc = B.shape[0]
+    nz = XS.shape[1]
     JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
     M = sk[:, None] * (sk[:, None] * JXS - Q @ (P @ XS))  # spans range(P), (3nc, nz)
 

@@ -19,9 +19,10 @@ except ImportError:  # older JAX
 
 from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
-from jaxgrasp._forces import configuration_maps, state_tables
+from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._batching import blocked_vmap, split, unsplit
+from jaxgrasp._batching import blocked_map, split, unsplit
+from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._validate import ENGINE_RTOL
@@ -145,8 +146,8 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     )
 
 
-def _setup(pre: _Prepared, states, rank_rtol: float):
-    """The Newton problem of configuration ``states`` (nc,) of a prepared grasp."""
+def _setup_front(pre: _Prepared, states, rank_rtol: float):
+    """:func:`_setup` up to the joint system (see :func:`jaxgrasp._forces.maps_front`)."""
     nc = states.shape[0]
     i = jnp.arange(nc)
     s = states - 1
@@ -155,12 +156,34 @@ def _setup(pre: _Prepared, states, rank_rtol: float):
     if pre.tables is not None:
         onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
         tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
-    f0, E, ycols, feasible = configuration_maps(
-        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, tables, rank_rtol
-    )
+    A, ctx = maps_front(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask,
+                        tables, rank_rtol)
+    return A, (ctx, B, nu)
+
+
+def _setup_back(pre: _Prepared, states, ctx, XS, rank_rtol: float):
+    ctx, B, nu = ctx
+    f0, E, ycols, feasible = maps_back(ctx, XS, pre.J_blocks, B, rank_rtol)
     pb = Problem(f0=f0, E=E, ycols=ycols, nu=nu, active=states != DETACHED,
                  attached=states == ATTACHED, mu=pre.mu, fmin=pre.fmin, fmax=pre.fmax, k=pre.k)
     return pb, B, feasible & ~pre.bad
+
+
+def _setup(pre: _Prepared, states, rank_rtol: float):
+    """The Newton problem of configuration ``states`` (nc,) of a prepared grasp."""
+    A, ctx = _setup_front(pre, states, rank_rtol)
+    return _setup_back(pre, states, ctx, spd_solve_many(A, pre.KqS), rank_rtol)
+
+
+def _setup_block(pre: _Prepared, states, rank_rtol: float, pre_axis=None):
+    """:func:`_setup` of a block of configurations (n, nc), their joint systems solved
+    together (batch-last elimination); ``pre_axis``: 0 when ``pre`` is batched too."""
+    A, ctx = jax.vmap(lambda p, st: _setup_front(p, st, rank_rtol),
+                      in_axes=(pre_axis, 0))(pre, states)
+    KqS = pre.KqS if pre_axis == 0 else jnp.broadcast_to(pre.KqS, (A.shape[0],) + pre.KqS.shape)
+    XS = spd_solve_many_batched(A, KqS)
+    return jax.vmap(lambda p, st, c, x: _setup_back(p, st, c, x, rank_rtol),
+                    in_axes=(pre_axis, 0, 0, 0))(pre, states, ctx, XS)
 
 
 def _finalize(pre: _Prepared, pb: Problem, B, feasible, res):
@@ -191,7 +214,7 @@ def _solve(pre: _Prepared, states, params: QualityParams):
 
 def _solve_many(pre: _Prepared, states, params: QualityParams):
     """Solve a batch of configurations (n, nc) of one prepared grasp, stragglers compacted."""
-    pb, B, feasible = blocked_vmap(lambda st: _setup(pre, st, params.rank_rtol), states)
+    pb, B, feasible = blocked_map(lambda st: _setup_block(pre, st, params.rank_rtol), states)
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     return jax.vmap(lambda p, b, f, r: _finalize(pre, p, b, f, r))(pb, B, feasible, res)
 
@@ -497,10 +520,10 @@ def _single_result(sol, states) -> QualityResult:
 def _quality_many(grasp, params, states, convention):
     """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
     def setup(g, p, st):
-        pre = _prepare(g, p, convention, tables=False)
-        return (pre,) + _setup(pre, st, params.rank_rtol)
+        pre = jax.vmap(lambda a, b: _prepare(a, b, convention, tables=False))(g, p)
+        return (pre,) + _setup_block(pre, st, params.rank_rtol, pre_axis=0)
 
-    pre, pb, B, feasible = blocked_vmap(lambda a: setup(*a), (grasp, params, states))
+    pre, pb, B, feasible = blocked_map(lambda a: setup(*a), (grasp, params, states))
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
     return jax.vmap(_single_result)(sol, states)

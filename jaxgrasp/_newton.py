@@ -266,7 +266,7 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
-def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=64):
+def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=32):
     """Minimise a batch of problems (leading axis n) with a refilled pool of Newton slots;
     differentiable like :func:`minimize` (see :func:`_minimize_batch`)."""
     return _minimize_batch(pb, rtol, max_steps, pool, min_pool)
@@ -278,14 +278,22 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
 
     A vmapped while loop runs until its slowest member stops, and a few problems need many
     more steps than the median (4 steps median, 41 at most over the 531,441 configurations of
-    the 12-contact grasp). Here ``pool`` slots (default ``max(n // 8, min_pool)``) each take
+    the 12-contact grasp). Here ``pool`` slots (default ``max(n // 32, min_pool)``) each take
     one Newton step per iteration; a slot whose problem stopped writes it back and takes the
-    next pending problem, so nearly every step computed is useful. The result is the same as
-    running each problem alone; only the order of the work differs.
+    next pending problem, so nearly every step computed is useful. Once the queue is empty and
+    at most ``pool // 8`` problems still run, those stragglers finish in a pool of that size
+    (a step of a small pool costs a fraction of one of the full pool). The result is the same
+    as running each problem alone; only the order of the work differs.
+
+    Measured side by side (exact PGR nc = 12 on the 2-core CI machine, chunks of 1024): the
+    cost of a step is nearly proportional to the pool (about 3 us per problem and 8 us per
+    step), so a small pool with little idle tail wins: pool 128 4.42 s, 64 4.08 s, 32 3.87 s,
+    and 3.76 s with the drain pool.
     """
     n = pb.f0.shape[0]
     states = blocked_vmap(lambda p: init_state(p, rtol), pb)
-    R = min(n, max(min_pool, n // 8) if pool is None else pool)
+    R = min(n, max(min_pool, n // 32) if pool is None else pool)
+    drain = max(R // 8, 1)
     if R == n:
         return finish(jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(pb, states))
     step = jax.vmap(lambda p, s: _stepper(p, rtol)(s))
@@ -294,17 +302,20 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
         return (st.status != _RUNNING) | (st.step >= max_steps)
 
     def cond(carry):
-        return jnp.any(carry[1])
+        # until the queue is empty and at most ``drain`` slots still run
+        live, nxt = carry[1], carry[4]
+        return jnp.any(live) & ((nxt < n_pending) | (jnp.sum(live) > drain))
 
     def body(carry):
-        idx, live, slot_pb, slot_st, nxt, n_pending, states = carry
+        idx, live, slot_pb, slot_st, nxt, out = carry
         slot_st = step(slot_pb, slot_st)
-        out = live & stopped(slot_st)
-        # write the stopped problems back (index n: dropped)
-        states = jax.tree_util.tree_map(
-            lambda x, u: x.at[jnp.where(out, idx, n)].set(u, mode="drop"), states, slot_st)
+        done = live & stopped(slot_st)
+        # write the stopped problems out (index n: dropped); ``out`` is only written in the
+        # loop (the pending problems are read from ``queue``), so XLA updates it in place
+        out = jax.tree_util.tree_map(
+            lambda x, u: x.at[jnp.where(done, idx, n)].set(u, mode="drop"), out, slot_st)
         # refill the free slots with the next pending problems, in order
-        free = out | ~live
+        free = done | ~live
         new = nxt + jnp.cumsum(free) - 1
         take = free & (new < n_pending)
         idx = jnp.where(free, jnp.where(take, new, n), idx)
@@ -313,20 +324,39 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
         pick = lambda a, b: jnp.where(  # noqa: E731
             take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
         slot_pb = jax.tree_util.tree_map(pick, slot_pb, _take(pb, src))
-        slot_st = jax.tree_util.tree_map(pick, slot_st, _take(states, src))
+        slot_st = jax.tree_util.tree_map(pick, slot_st, _take(queue, src))
         nxt = jnp.minimum(nxt + jnp.sum(free), n_pending)
-        return idx, live, slot_pb, slot_st, nxt, n_pending, states
+        return idx, live, slot_pb, slot_st, nxt, out
 
     # the queue: pending problems first (those stopped at their start never enter a slot)
     order = jnp.argsort(stopped(states), stable=True)
     n_pending = jnp.sum(~stopped(states))
-    pb, sto = _take(pb, order), _take(states, order)
+    pb, queue = _take(pb, order), _take(states, order)
     idx = jnp.arange(R)
     live = idx < n_pending
-    carry = (jnp.where(live, idx, n), live, _take(pb, idx), _take(sto, idx),
-             jnp.minimum(n_pending, R), n_pending, sto)
-    sto = lax.while_loop(cond, body, carry)[-1]
-    return finish(_take(sto, jnp.argsort(order)))
+    carry = (jnp.where(live, idx, n), live, _take(pb, idx), _take(queue, idx),
+             jnp.minimum(n_pending, R), queue)
+    idx, live, slot_pb, slot_st, _, out = lax.while_loop(cond, body, carry)
+
+    # the stragglers (a few problems need many more steps than the median) finish in a pool
+    # of ``drain`` slots: a step of the full pool costs several times one of the small pool
+    keep = jnp.argsort(~live, stable=True)[:drain]
+    d_idx, d_live0 = idx[keep], live[keep]
+    d_pb = _take(slot_pb, keep)
+
+    def drain_body(c):
+        d_live, d_st = c
+        stepped = step(d_pb, d_st)
+        d_st = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(d_live.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            d_st, stepped)
+        return d_live & ~stopped(d_st), d_st
+
+    _, d_st = lax.while_loop(lambda c: jnp.any(c[0]), drain_body,
+                             (d_live0, _take(slot_st, keep)))
+    out = jax.tree_util.tree_map(
+        lambda x, u: x.at[jnp.where(d_live0, d_idx, n)].set(u, mode="drop"), out, d_st)
+    return finish(_take(out, jnp.argsort(order)))
 
 
 @_minimize_batch.defjvp
