@@ -71,11 +71,16 @@ def barrier_cost(f, nu, active, attached, mu, fmin, fmax, k):
     SynGrasp's normalisation (Pozzi et al. 2017 Eq. (11) with the sum divided by the number
     of non-detached contacts). Arguments as :func:`contact_terms`.
     """
+    return cost_of(jnp.sum(f * f, -1), jnp.sum(f * nu, -1), active, attached, mu, fmin, fmax,
+                   k)
+
+
+def cost_of(r2, fn, active, attached, mu, fmin, fmax, k):
+    """:func:`barrier_cost` from each contact's squared force ``r2`` and normal force ``fn``
+    (``r2`` is clamped at 0: it may come from an expansion with rounding)."""
     alpha = 1.0 / jnp.sqrt(1.0 + mu**2)
-    r2 = jnp.sum(f * f, -1)
     pos = r2 > 0
     r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
-    fn = jnp.sum(f * nu, -1)
     p1 = barrier(fmin - fn, k)[0]
     p2 = barrier(r - fmax, k)[0]
     p3 = barrier(alpha * r - fn, k)[0]

@@ -31,7 +31,7 @@ import numpy as np
 from jax import lax
 
 from jaxgrasp._batching import blocked_vmap
-from jaxgrasp._cost import barrier_cost, contact_terms
+from jaxgrasp._cost import barrier_cost, contact_terms, cost_of
 from jaxgrasp._linalg import spd_solve
 
 
@@ -86,7 +86,20 @@ def _model(f0, E, nu, active, attached, mu, fmin, fmax, k):
         Hy = jnp.einsum("ikz,ikl,ilw->zw", Eb, H, Eb) / n_act
         return jnp.sum(v) / n_act, gy, Hy
 
-    return value, full
+    def line(y, dy):
+        """``t -> V(y + t dy)`` from per-contact dot products: a trial of the line search
+        costs the barriers only (``|f|^2`` and ``f_n`` are quadratic and linear in t)."""
+        fy = (f0 + E @ y).reshape(nc, 3)
+        fd = (E @ dy).reshape(nc, 3)
+        a, b, c = jnp.sum(fy * fy, -1), 2.0 * jnp.sum(fy * fd, -1), jnp.sum(fd * fd, -1)
+        p, q = jnp.sum(fy * nu, -1), jnp.sum(fd * nu, -1)
+
+        def at(t):
+            return cost_of(a + t * (b + t * c), p + t * q, active, attached, mu, fmin, fmax, k)
+
+        return at
+
+    return value, full, line
 
 
 def start_point(f0, E, ycols, nu, active, fmin, fmax):
@@ -132,8 +145,8 @@ class _State:
 
 
 def _functions(pb: Problem, rtol):
-    value, full = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
-                         pb.k)
+    value, full, line = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin,
+                               pb.fmax, pb.k)
     fix = jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
 
     def direction(g, H):
@@ -146,7 +159,7 @@ def _functions(pb: Problem, rtol):
         st = jnp.where(~finite, Status.NONFINITE, jnp.where(done, Status.CONVERGED, _RUNNING))
         return st.astype(jnp.int32)
 
-    return value, full, direction, status_of
+    return value, full, line, direction, status_of
 
 
 def init_state(pb: Problem, rtol) -> _State:
@@ -156,11 +169,11 @@ def init_state(pb: Problem, rtol) -> _State:
     its multiples 0, 1/4, 1/2, 2, 4: six cost evaluations that shorten the slowest solves
     (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side).
     """
-    value, full, direction, status_of = _functions(pb, rtol)
+    _, full, line, direction, status_of = _functions(pb, rtol)
     y_ls = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
     # the least-squares point and scalings of it: keep the one of lowest V
-    cands = _START_SCALES[:, None] * y_ls[None, :]
-    y = cands[jnp.argmin(jax.vmap(value)(cands))]
+    scales = _START_SCALES.astype(y_ls.dtype)
+    y = scales[jnp.argmin(jax.vmap(line(jnp.zeros_like(y_ls), y_ls))(scales))] * y_ls
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
     return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))
@@ -168,12 +181,12 @@ def init_state(pb: Problem, rtol) -> _State:
 
 def _stepper(pb: Problem, rtol):
     """The Newton step ``state -> state`` of one problem (see :func:`run`)."""
-    value, full, direction, status_of = _functions(pb, rtol)
+    _, full, line, direction, status_of = _functions(pb, rtol)
     mult = _SHRINK ** (jnp.arange(_N_TRIALS, dtype=pb.f0.dtype) - _N_LONG)
 
     def step(st: _State) -> _State:
         ts = st.tscale * mult
-        trial = jax.vmap(lambda t: value(st.y + t * st.dy))(ts)
+        trial = jax.vmap(line(st.y, st.dy))(ts)
         ok = trial <= st.V - _ARMIJO * ts * st.dec2
         found = jnp.any(ok)
         j = jnp.argmin(jnp.where(ok, trial, jnp.inf))
@@ -228,7 +241,7 @@ def _implicit_tangents(pb: Problem, dpb: Problem, res: NewtonResult):
     """Tangents of the optimum y* and of V* = V(y*) of one problem (see the module doc)."""
     y = res.y
     ok = (res.status == Status.CONVERGED) & jnp.all(jnp.isfinite(y))
-    _, full = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
+    _, full, _ = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin, pb.fmax,
                         pb.k)
     H = full(y)[2] + jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
     H = jnp.where(ok & jnp.all(jnp.isfinite(H)), H, jnp.eye(H.shape[0], dtype=H.dtype))
