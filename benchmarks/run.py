@@ -2,9 +2,9 @@
 
 Usage (from the repository root):
 
-    python benchmarks/run.py            # the suite (nc up to 12; --nc 15 adds the full PGR)
+    python benchmarks/run.py            # the suite, nc = 3 ... 15 (about 20 min on 2 cores)
     python benchmarks/run.py --quick    # a smoke run at tiny sizes
-    python benchmarks/run.py --nc 15 --only pgr_scaling --out benchmarks/results/nc15
+    python benchmarks/run.py --nc 12 15 --only pgr_scaling --out /tmp/bench   # a part
 
 Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png}, ideas.{md,csv} (the
 exact search with bound pruning and device sharding switched off and on) and machine.md.
@@ -246,7 +246,7 @@ def main(argv=None):
     if args.quick:
         ncs, sizes, args.repeats, args.scipy_sample = args.nc or [3, 4], [1, 16], 1, 3
     else:
-        ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12], [1, 10, 100, 1000, 10000, 100000]
+        ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12, 15], [1, 10, 100, 1000, 10000, 100000]
     (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
     parts = args.only or ("pgr_scaling", "ideas", "pcr_throughput")
     if "pgr_scaling" in parts:
