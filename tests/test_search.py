@@ -12,7 +12,8 @@ import pytest
 
 import jaxgrasp
 from jaxgrasp import _measures
-from jaxgrasp._linalg import spd_solve_many, thin_qr
+from jaxgrasp import _newton
+from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched, thin_qr
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -76,6 +77,61 @@ def test_linalg_kernels_match_numpy():
     b = rng.normal(size=(21, 3))
     np.testing.assert_allclose(np.asarray(spd_solve_many(jnp.asarray(S), jnp.asarray(b))),
                                np.linalg.solve(S, b), rtol=1e-10, atol=1e-12)
+
+
+def test_batched_elimination_matches_numpy():
+    rng = np.random.default_rng(1)
+    C = rng.normal(size=(5, 30, 21))
+    S = np.einsum("bki,bkj->bij", C, C) + np.eye(21)
+    b = rng.normal(size=(5, 21, 3))
+    X = np.asarray(spd_solve_many_batched(jnp.asarray(S), jnp.asarray(b)))
+    np.testing.assert_allclose(X, np.linalg.solve(S, b), rtol=1e-10, atol=1e-12)
+    one = np.asarray(spd_solve_many(jnp.asarray(S[2]), jnp.asarray(b[2])))
+    np.testing.assert_allclose(X[2], one, rtol=1e-13, atol=1e-15)
+
+
+def _problems(grasp, n=48, seed=0):
+    """Newton problems of ``n`` random feasible-looking configurations of ``grasp``."""
+    params = jaxgrasp.QualityParams()
+    pre = _measures._prepare(grasp, params, "syngrasp")
+    rng = np.random.default_rng(seed)
+    st = rng.integers(1, 4, size=(4 * n, grasp.nc)).astype(np.int32)
+    st = st[3 * (st == 1).sum(1) + (st == 2).sum(1) >= 6][:n]
+    pb, _, feasible = jax.vmap(lambda x: _measures._setup(pre, x, params.rank_rtol))(
+        jnp.asarray(st))
+    return pb, np.asarray(feasible), params
+
+
+def test_line_search_trials_equal_the_cost(ref_grasps):
+    """The trials' per-contact expansion of |f + t E dy|^2 and f_n gives V(y + t dy)."""
+    pb, feasible, params = _problems(ref_grasps[6], n=16)
+    st = jax.vmap(lambda p: _newton.init_state(p, params.newton_rtol))(pb)
+    ts = jnp.array([0.0, 1e-3, 0.25, 1.0, 4.0, 64.0])
+
+    def both(p, s):
+        _, _, line, _, _ = _newton._functions(p, params.newton_rtol)
+        direct = jax.vmap(lambda t: _newton._cost(p, s.y + t * s.dy))(ts)
+        return jax.vmap(line(s.y, s.dy))(ts), direct
+
+    fast, direct = map(np.asarray, jax.vmap(both)(pb, st))
+    ok = feasible[:, None] & np.isfinite(direct)
+    assert ok.sum() > 50
+    np.testing.assert_allclose(fast[ok], direct[ok], rtol=1e-9)
+
+
+def test_pooled_newton_equals_each_problem_alone(ref_grasps):
+    """The refilled pool (and its drain pool) only reorders the work."""
+    pb, feasible, params = _problems(ref_grasps[6])
+    alone = jax.vmap(lambda p: _newton.minimize(p, rtol=params.newton_rtol,
+                                                max_steps=params.max_steps))(pb)
+    pooled = _newton.minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps,
+                                    pool=8, min_pool=8)
+    assert feasible.sum() > 20
+    np.testing.assert_array_equal(np.asarray(pooled.status), np.asarray(alone.status))
+    assert np.max(np.abs(np.asarray(pooled.n_steps) - np.asarray(alone.n_steps))) <= 1
+    v_p, v_a = np.asarray(pooled.value)[feasible], np.asarray(alone.value)[feasible]
+    np.testing.assert_allclose(v_p, v_a, rtol=1e-10)
+    assert np.max(np.asarray(alone.n_steps)) > np.median(np.asarray(alone.n_steps))  # stragglers
 
 
 def test_engine_calls_no_lapack(ref_grasps):
