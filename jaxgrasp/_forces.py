@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxgrasp._linalg import safe_sqrt, spd_solve_many, thin_qr
+from jaxgrasp._linalg import safe_sqrt, thin_qr
 
 _EPS = jnp.finfo(jnp.float64).eps
 # a singular value of the internal-force map below NOISE_FACTOR * eps * (a bound of the map's
@@ -101,8 +101,13 @@ def _pivoted_basis(M, tol_of):
     return jnp.stack(qs, 1) * keep[None, :], keep
 
 
-def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
-    """Return the particular force, the internal-force basis and feasibility of a configuration.
+def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
+    """The maps of a configuration up to its joint system: ``(A, ctx)``.
+
+    The maps need ``X S = A^-1 Kq S`` (``A`` (nq, nq) symmetric positive definite);
+    :func:`maps_back` finishes them from ``ctx`` and ``X S``. The two halves are split so
+    that a block of configurations can solve its systems together
+    (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
 
     Args:
       G_blocks: (6, nc, 3) grasp matrix, column block per contact (world force).
@@ -114,23 +119,7 @@ def configuration_maps(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank
       tables: the configuration's sum of :func:`state_tables` rows, or None to form the
         products from G_C and J_C.
       rank_rtol: relative rank tolerance.
-
-    Returns:
-      f0: (3 nc,) particular reduced force ``-G_K^R w``.
-      E: (3 nc, nz) orthonormal basis of the controllable internal forces (reduced
-        coordinates), zero columns beyond its rank.
-      ycols: (nz,) bool, which columns of E are used.
-      feasible: bool scalar.
     """
-    A, ctx = maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol)
-    return maps_back(ctx, spd_solve_many(A, KqS), J_blocks, B, rank_rtol)
-
-
-def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
-    """:func:`configuration_maps` up to its joint system: ``(A, ctx)``, where the maps need
-    ``X S = A^-1 Kq S`` (``A`` (nq, nq) symmetric positive definite) and ``ctx`` the rest
-    for :func:`maps_back`. Split so that a batch of configurations can solve its systems
-    together (:func:`jaxgrasp._linalg.spd_solve_many_batched`)."""
     nc = B.shape[0]
     nq = Kq.shape[0]
     Gc = jnp.einsum("aik,ikl->ail", G_blocks, B).reshape(6, 3 * nc)
@@ -171,8 +160,15 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
 
 
 def maps_back(ctx, XS, J_blocks, B, rank_rtol):
-    """The rest of :func:`configuration_maps` from :func:`maps_front`'s ``ctx`` and
-    ``X S`` (nq, nz)."""
+    """The maps of a configuration from :func:`maps_front`'s ``ctx`` and ``X S`` (nq, nz).
+
+    Returns:
+      f0: (3 nc,) particular reduced force ``-G_K^R w``.
+      E: (3 nc, nz) orthonormal basis of the controllable internal forces (reduced
+        coordinates), zero columns beyond its rank.
+      ycols: (nz,) bool, which columns of E are used.
+      feasible: bool scalar.
+    """
     sk, n_comp, Q, P, f0, feasible = ctx
     nc = B.shape[0]
     nz = XS.shape[1]

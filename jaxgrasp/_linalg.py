@@ -51,43 +51,21 @@ def spd_solve(H, g, rel_shift=1e-13):
 
 
 def spd_solve_many(A, B):
-    """Solve ``A X = B`` for a symmetric positive definite A (n, n) and B (n, m).
-
-    Gaussian elimination without pivoting (stable for SPD matrices): one rank-1 update of
-    the whole matrix per column, then back substitution, both as ``fori_loop`` s over the
-    columns of whole-array operations, which XLA vectorises across a vmapped batch and
-    compiles once (an unrolled version took twice as long to compile, no faster to run).
-    """
-    n = A.shape[-1]
-    rows = jnp.arange(n)
-
-    def eliminate(j, AB):
-        A, B = AB
-        piv = lax.dynamic_index_in_dim(A, j, 0, keepdims=False)  # row j
-        c = jnp.where(rows > j, lax.dynamic_index_in_dim(A, j, 1, keepdims=False) / piv[j], 0.0)
-        rb = lax.dynamic_index_in_dim(B, j, 0, keepdims=False)
-        return A - c[:, None] * piv[None, :], B - c[:, None] * rb[None, :]
-
-    A, B = lax.fori_loop(0, n, eliminate, (A, B))
-    d = jnp.diagonal(A)
-
-    def substitute(k, X):
-        i = n - 1 - k
-        row = lax.dynamic_index_in_dim(A, i, 0, keepdims=False)
-        acc = lax.dynamic_index_in_dim(B, i, 0, keepdims=False) - jnp.where(
-            rows > i, row, 0.0) @ X
-        return lax.dynamic_update_index_in_dim(X, acc / d[i], i, 0)
-
-    return lax.fori_loop(0, n, substitute, jnp.zeros_like(B))
+    """Solve ``A X = B`` for a symmetric positive definite A (n, n) and B (n, m): one system
+    of :func:`spd_solve_many_batched`."""
+    return spd_solve_many_batched(A[None], B[None])[0]
 
 
 def spd_solve_many_batched(A, B):
-    """:func:`spd_solve_many` for a batch: A (b, n, n), B (b, n, m) -> X (b, n, m).
+    """Solve ``A X = B`` for a batch of symmetric positive definite A (b, n, n), B (b, n, m).
 
-    The same elimination on arrays laid out batch last ((n, n, b)), so that every update
-    is a vector operation across the batch instead of across a row of 21: 6.9 -> 4.7 us per
-    21 x 21 system with 3 right-hand sides in blocks of 64 (2-core CI machine), transposes
-    included.
+    Gaussian elimination without pivoting (stable for SPD matrices): one rank-1 update of
+    the whole matrix per column, then back substitution, both as ``fori_loop`` s over the
+    columns of whole-array operations (compiled once; an unrolled version took twice as long
+    to compile and was no faster). The arrays are laid out batch last ((n, n, b)), so that
+    every update is a vector operation across the batch instead of across a row of 21:
+    6.9 -> 4.7 us per 21 x 21 system with 3 right-hand sides in blocks of 64 against the
+    same elimination vmapped batch first (2-core CI machine), transposes included.
     """
     n = A.shape[-1]
     A = jnp.moveaxis(A, 0, -1)

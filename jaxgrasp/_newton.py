@@ -145,8 +145,8 @@ class _State:
 
 
 def _functions(pb: Problem, rtol):
-    value, full, line = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin,
-                               pb.fmax, pb.k)
+    _, full, line = _model(pb.f0, pb.E, pb.nu, pb.active, pb.attached, pb.mu, pb.fmin,
+                           pb.fmax, pb.k)
     fix = jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
 
     def direction(g, H):
@@ -159,7 +159,7 @@ def _functions(pb: Problem, rtol):
         st = jnp.where(~finite, Status.NONFINITE, jnp.where(done, Status.CONVERGED, _RUNNING))
         return st.astype(jnp.int32)
 
-    return value, full, line, direction, status_of
+    return full, line, direction, status_of
 
 
 def init_state(pb: Problem, rtol) -> _State:
@@ -169,7 +169,7 @@ def init_state(pb: Problem, rtol) -> _State:
     its multiples 0, 1/4, 1/2, 2, 4: six cost evaluations that shorten the slowest solves
     (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side).
     """
-    _, full, line, direction, status_of = _functions(pb, rtol)
+    full, line, direction, status_of = _functions(pb, rtol)
     y_ls = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
     # the least-squares point and scalings of it: keep the one of lowest V
     scales = _START_SCALES.astype(y_ls.dtype)
@@ -181,7 +181,7 @@ def init_state(pb: Problem, rtol) -> _State:
 
 def _stepper(pb: Problem, rtol):
     """The Newton step ``state -> state`` of one problem (see :func:`run`)."""
-    _, full, line, direction, status_of = _functions(pb, rtol)
+    full, line, direction, status_of = _functions(pb, rtol)
     mult = _SHRINK ** (jnp.arange(_N_TRIALS, dtype=pb.f0.dtype) - _N_LONG)
 
     def step(st: _State) -> _State:
@@ -279,6 +279,12 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
+def _where_rows(rows, new, old):
+    """Per leading index, ``new`` where ``rows`` (bool (n,)) else ``old`` (pytrees)."""
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(rows.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), old, new)
+
+
 def minimize_batch(pb: Problem, *, rtol, max_steps, pool=None, min_pool=32):
     """Minimise a batch of problems (leading axis n) with a refilled pool of Newton slots;
     differentiable like :func:`minimize` (see :func:`_minimize_batch`)."""
@@ -334,10 +340,8 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
         idx = jnp.where(free, jnp.where(take, new, n), idx)
         live = jnp.where(free, take, live)
         src = jnp.minimum(idx, n - 1)
-        pick = lambda a, b: jnp.where(  # noqa: E731
-            take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
-        slot_pb = jax.tree_util.tree_map(pick, slot_pb, _take(pb, src))
-        slot_st = jax.tree_util.tree_map(pick, slot_st, _take(queue, src))
+        slot_pb = _where_rows(take, _take(pb, src), slot_pb)
+        slot_st = _where_rows(take, _take(queue, src), slot_st)
         nxt = jnp.minimum(nxt + jnp.sum(free), n_pending)
         return idx, live, slot_pb, slot_st, nxt, out
 
@@ -359,10 +363,7 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
 
     def drain_body(c):
         d_live, d_st = c
-        stepped = step(d_pb, d_st)
-        d_st = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(d_live.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
-            d_st, stepped)
+        d_st = _where_rows(d_live, step(d_pb, d_st), d_st)
         return d_live & ~stopped(d_st), d_st
 
     _, d_st = lax.while_loop(lambda c: jnp.any(c[0]), drain_body,

@@ -109,7 +109,7 @@ def test_line_search_trials_equal_the_cost(ref_grasps):
     ts = jnp.array([0.0, 1e-3, 0.25, 1.0, 4.0, 64.0])
 
     def both(p, s):
-        _, _, line, _, _ = _newton._functions(p, params.newton_rtol)
+        _, line, _, _ = _newton._functions(p, params.newton_rtol)
         direct = jax.vmap(lambda t: _newton._cost(p, s.y + t * s.dy))(ts)
         return jax.vmap(line(s.y, s.dy))(ts), direct
 
