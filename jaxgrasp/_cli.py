@@ -71,20 +71,42 @@ def _demo(args) -> int:
 
 
 def _score(args) -> int:
-    from jaxgrasp import _score
+    from jaxgrasp import _distributed, _score
 
     if args.dtype != "float64":
         raise ValueError(f"--dtype: {_FLOAT32}")
+    launch = _distributed.launch_options(args.distributed, args.coordinator,
+                                         args.num_processes, args.process_id)
     params = {k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")}
     if args.chunk is None:
         args.chunk = 1024 if args.method == "pcr" else 64
-    summary = _score.score(args.db, args.out, method=args.method, h=args.h,
-                           convention=args.convention, chunk=args.chunk, resume=args.resume,
-                           overwrite=args.overwrite, params=params, devices=args.devices,
-                           lam=args.lam, progress=not args.quiet)
+    options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
+                   resume=args.resume, overwrite=args.overwrite, params=params,
+                   devices=args.devices, lam=args.lam, progress=not args.quiet)
+    if not launch.distributed:
+        summary = _score.score(args.db, args.out, **options)
+    else:
+        # what can be checked without the database, before the runtime starts
+        _score.check_output(args.out, args.method, args.chunk, resume=args.resume,
+                            overwrite=args.overwrite)
+        _distributed.initialize(launch)
+        try:
+            summary = _score.score_distributed(args.db, args.out, **options)
+        finally:
+            _distributed.shutdown()
     print(json.dumps(summary), file=sys.stderr if args.quiet else sys.stdout)
-    bad = {k: v for k, v in summary.get("status", {}).items()
+    # process 0 of several answers for the merged output, the others for their parts
+    bad = {k: v for k, v in summary.get("merged", summary).get("status", {}).items()
            if k not in ("CONVERGED", "INFEASIBLE")}
+    return EXIT_UNCONVERGED if bad else EXIT_OK
+
+
+def _merge(args) -> int:
+    from jaxgrasp import _score
+
+    summary = _score.merge(args.out, overwrite=args.overwrite, keep_parts=args.keep_parts)
+    print(json.dumps(summary))
+    bad = {k: v for k, v in summary["status"].items() if k not in ("CONVERGED", "INFEASIBLE")}
     return EXIT_UNCONVERGED if bad else EXIT_OK
 
 
@@ -176,8 +198,35 @@ def build_parser() -> argparse.ArgumentParser:
                     help="float64 only: float32 is refused (the barrier reaches 1.5e12)")
     sc.add_argument("--lam", action="store_true", help="also store the contact forces")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
+    from jaxgrasp._distributed import DISTRIBUTED_MODES
+
+    sc.add_argument("--distributed", choices=DISTRIBUTED_MODES, default="auto",
+                    help="several processes under jax.distributed, each scoring its block of "
+                         "chunks into OUT.part-<I>-of-<N>.h5, process 0 merging them into OUT "
+                         "at the end. auto (default): when --coordinator / --num-processes / "
+                         "--process-id are given or this is one of several tasks of a SLURM "
+                         "step (srun) or an Open MPI launch (mpirun); on: always (JAX detects "
+                         "the cluster); off: never")
+    sc.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                    help="address of process 0's coordination service")
+    sc.add_argument("--num-processes", default=None, metavar="N", help="number of processes")
+    sc.add_argument("--process-id", default=None, metavar="I",
+                    help="this process, 0 .. N-1")
     _add_params(sc)
     sc.set_defaults(func=_score)
+
+    mg = sub.add_parser(
+        "merge", help="merge the part files of a multi-process score run",
+        description="Join the complete part files OUT.part-<I>-of-<N>.h5 of `jaxgrasp score "
+                    "--out OUT` under several processes into OUT (.h5, .csv or .parquet, "
+                    "written atomically): the file one process would have written. Refuses "
+                    "a missing, incomplete or mismatched part, naming it. Exit codes as for "
+                    "score.")
+    mg.add_argument("out", help="the --out of the score run (.h5, .csv or .parquet)")
+    mg.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    mg.add_argument("--keep-parts", action="store_true",
+                    help="keep the part files (default: removed once OUT is written)")
+    mg.set_defaults(func=_merge)
 
     ex = sub.add_parser("example-db", help="write an example database (paradigmatic hand)",
                         description="Write an example grasp database: the paradigmatic hand "

@@ -7,25 +7,43 @@ readable file whose committed chunks are complete; ``resume=True`` scores only t
 not committed. A CSV output is written at the end, atomically (temporary file + rename),
 from its checkpoint ``<out>.ckpt.h5``, which is then removed; so is a ``.parquet`` output
 (needs pyarrow).
+
+Several processes (``jax.distributed``, :func:`score_distributed`) each score a contiguous
+block of the chunks (:func:`jaxgrasp.process_shard` of the chunks) into their own part file
+``<out>.part-<I>-of-<N>.h5`` of the same layout, resumable the same way; :func:`merge` joins
+the complete parts into ``out``. The chunks are those of one process scoring everything, so
+every grasp is scored in the same batch as there, and the merged file holds the same rows and
+values as a single-process run of the same options.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import glob
 import json
 import pathlib
+import re
 import time
 
 import numpy as np
 
+from jaxgrasp._distributed import process_shard
 from jaxgrasp._io import atomic_path
 
 METHODS = ("pcr", "exact", "h1", "h2")
 _PARAMS = ("mu", "fmin", "fmax")
 RESULT_FIELDS = ("value", "status", "states", "n_configurations", "n_solved")
+_SUFFIXES = (".h5", ".hdf5", ".csv", ".parquet")
+_FORMAT = "jaxgrasp-results"
+_PART_NAME = re.compile(r"\.part-(\d+)-of-(\d+)\.h5")
 
 
 class ResumeError(ValueError):
     """An existing results file does not belong to this run."""
+
+
+class MergeError(ValueError):
+    """Part files that cannot be merged: missing, incomplete or of another run."""
 
 
 def _run_key(db_path, n, nc, method, h, convention, chunk, params, lam):
@@ -34,29 +52,55 @@ def _run_key(db_path, n, nc, method, h, convention, chunk, params, lam):
                            params=params, lam=bool(lam)), sort_keys=True)
 
 
-def _create(path, key, n, nc, n_chunks, lam, object_id):
+def _layout(f, key, n, nc, n_chunks, lam, object_id):
+    """Fill an open, empty HDF5 file with the datasets of n unscored rows."""
+    import h5py
+
+    f.attrs["format"] = _FORMAT
+    f.attrs["run"] = key
+    f.create_dataset("value", data=np.full(n, np.nan))
+    f.create_dataset("status", data=np.full(n, -1, np.int32))
+    f.create_dataset("states", data=np.zeros((n, nc), np.int8))
+    f.create_dataset("n_configurations", data=np.zeros(n, np.int64))
+    f.create_dataset("n_solved", data=np.zeros(n, np.int64))
+    if lam:
+        f.create_dataset("lam", data=np.full((n, 3 * nc), np.nan))
+    if object_id is not None:
+        f.create_dataset("object_id", data=np.asarray(object_id).astype(object),
+                         dtype=h5py.string_dtype())
+    f.create_dataset("committed", data=np.zeros(n_chunks, bool))
+    f.create_dataset("seconds", data=np.zeros(n_chunks))
+
+
+def _create(path, key, n, nc, n_chunks, lam, object_id, part=None):
     import h5py
 
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs["format"] = "jaxgrasp-results"
-        f.attrs["run"] = key
-        f.create_dataset("value", data=np.full(n, np.nan))
-        f.create_dataset("status", data=np.full(n, -1, np.int32))
-        f.create_dataset("states", data=np.zeros((n, nc), np.int8))
-        f.create_dataset("n_configurations", data=np.zeros(n, np.int64))
-        f.create_dataset("n_solved", data=np.zeros(n, np.int64))
-        if lam:
-            f.create_dataset("lam", data=np.full((n, 3 * nc), np.nan))
-        if object_id is not None:
-            f.create_dataset("object_id", data=object_id.astype(object),
-                             dtype=h5py.string_dtype())
-        f.create_dataset("committed", data=np.zeros(n_chunks, bool))
-        f.create_dataset("seconds", data=np.zeros(n_chunks))
+        _layout(f, key, n, nc, n_chunks, lam, object_id)
+        if part is not None:
+            f.attrs["part"] = json.dumps(part, sort_keys=True)
+
+
+def _part_attr(f):
+    return json.loads(f.attrs["part"]) if "part" in f.attrs else None
+
+
+def part_path(out, process_index: int, process_count: int) -> pathlib.Path:
+    """The part file that process ``process_index`` of ``process_count`` writes for ``out``.
+
+    Example:
+      >>> from jaxgrasp import _score
+      >>> _score.part_path("res.csv", 1, 4).name
+      'res.csv.part-1-of-4.h5'
+    """
+    out = pathlib.Path(out)
+    return out.with_name(f"{out.name}.part-{int(process_index)}-of-{int(process_count)}.h5")
 
 
 def read_results(path) -> dict:
-    """The rows of the committed chunks of a results file (``.h5``, also of a killed run) or
-    of a finished CSV, as a dict of arrays (``index``: the database rows)."""
+    """The rows of the committed chunks of a results file (``.h5``, also of a killed run, or
+    a part file of one process) or of a finished CSV / Parquet file, as a dict of arrays
+    (``index``: the database rows)."""
     path = pathlib.Path(path)
     if path.suffix == ".parquet":
         table = _pyarrow().parquet.read_table(path).to_pydict()
@@ -82,11 +126,12 @@ def read_results(path) -> dict:
     with h5py.File(path, "r") as f:
         committed = f["committed"][()]
         chunk = json.loads(f.attrs["run"])["chunk"]
+        part = _part_attr(f)
         n = f["value"].shape[0]
         done = np.zeros(n, bool)
         for c in np.flatnonzero(committed):
             done[c * chunk:(c + 1) * chunk] = True
-        out = {"index": np.flatnonzero(done)}
+        out = {"index": np.flatnonzero(done) + (part["start"] if part else 0)}
         for name in RESULT_FIELDS + ("lam", "object_id"):
             if name in f:
                 v = f[name][()][done]
@@ -94,6 +139,8 @@ def read_results(path) -> dict:
                     v = np.array([x.decode() if isinstance(x, bytes) else str(x) for x in v])
                 out[name] = v
         out["run"] = json.loads(f.attrs["run"])
+        if part:
+            out["part"] = part
         out["seconds"] = f["seconds"][()][committed]
     return out
 
@@ -136,6 +183,205 @@ def _write_csv(ckpt, out):
             w.writerow(row + ([res["object_id"][j]] if has_id else []))
 
 
+def _check_output(out, method, chunk) -> pathlib.Path:
+    """Check the options that need no database; returns ``out`` as a path."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    out = pathlib.Path(out)
+    if out.suffix not in _SUFFIXES:
+        raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")
+    if out.suffix == ".parquet":
+        _pyarrow()  # fail before any work
+    return out
+
+
+def _is_table(out) -> bool:
+    """A CSV / Parquet output is written whole at the end from an HDF5 checkpoint."""
+    return pathlib.Path(out).suffix in (".csv", ".parquet")
+
+
+def _checkpoint(out) -> pathlib.Path:
+    return out.with_name(out.name + ".ckpt.h5") if _is_table(out) else out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """A database and the options that fix every result of scoring it."""
+
+    db_path: str
+    data: object  # jaxgrasp.db.GraspDB
+    method: str
+    h: int
+    convention: str
+    chunk: int
+    defaults: dict
+    lam: bool
+
+    @property
+    def n(self) -> int:
+        return self.data.n
+
+    @property
+    def nc(self) -> int:
+        return self.data.nc
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n // self.chunk)
+
+    @property
+    def key(self) -> str:
+        return _run_key(self.db_path, self.n, self.nc, self.method, self.h, self.convention,
+                        self.chunk, self.defaults, self.lam)
+
+
+def _job(db_path, method, h, convention, chunk, params, lam) -> _Job:
+    import jaxgrasp
+    from jaxgrasp import db as dbmod
+
+    data = dbmod.read(db_path)
+    if method == "exact" and data.nc > jaxgrasp.EXACT_NC_LIMIT:
+        raise ValueError(f"method: exact PGR of nc = {data.nc} padded contacts is too large "
+                         "here; use h1 or h2")
+    if method == "h2" and not 1 <= h <= data.nc:
+        raise ValueError(f"h: expected an integer in [1, nc={data.nc}], got {h}")
+    defaults = {**dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3), **(params or {})}
+    return _Job(str(db_path), data, method, h, convention, int(chunk), defaults, bool(lam))
+
+
+def _open(path, job, resume, rows, part=None):
+    """Check a results file of ``job`` to resume, or create it for database rows ``rows``."""
+    import h5py
+
+    if path.exists() and resume:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("run") != job.key or _part_attr(f) != part:
+                raise ResumeError(f"out: {path} was written by another run (other database, "
+                                  "options or number of processes); pass --overwrite "
+                                  "(overwrite=True) to replace it")
+    else:
+        object_id = job.data.object_id
+        _create(path, job.key, rows.stop - rows.start, job.nc,
+                -(-(rows.stop - rows.start) // job.chunk), job.lam,
+                None if object_id is None else object_id[rows], part)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Scored:
+    """What one call of :func:`_score_chunks` did."""
+
+    chunks: int
+    rows: int
+    complete: bool
+    status: np.ndarray  # (rows of the file,) -1 where not scored yet
+    seconds: np.ndarray  # (chunks,) of this call, in order
+
+
+def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _Scored:
+    """Score the uncommitted chunks of results file ``path``, whose rows are the database
+    rows ``start, start + 1, ...`` in chunks of ``job.chunk`` (``start`` is a multiple of it
+    unless the file has no rows, so the chunks are those of one process scoring everything)."""
+    import h5py
+    import jax
+    import jax.numpy as jnp
+
+    import jaxgrasp
+
+    chunk, data = job.chunk, job.data
+
+    def score_chunk(g, p, m):
+        qp = jaxgrasp.QualityParams(**p)
+        if job.method == "pcr":
+            return jaxgrasp.pcr(g, qp, convention=job.convention, devices=devices,
+                                contact_mask=m)
+        return jaxgrasp.pgr(g, qp, method=job.method, h=job.h, convention=job.convention,
+                            devices=devices, contact_mask=m)
+
+    bar = None
+    scored = rows_now = 0
+    with h5py.File(path, "r+") as f:
+        n = f["value"].shape[0]
+        todo = np.flatnonzero(~f["committed"][()])
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, initial=n - min(n, sum(
+                min(chunk, n - c * chunk) for c in todo)), unit="grasp", dynamic_ncols=True,
+                desc=desc)
+        for c in todo:
+            if stop_after is not None and scored >= stop_after:
+                break
+            t0 = time.perf_counter()
+            lo, hi = c * chunk, min(n, (c + 1) * chunk)
+            # pad with copies of the last row: one compiled program for every chunk
+            rows = start + np.arange(lo, lo + chunk).clip(max=hi - 1)
+            g = data.grasps(rows)
+            stored = data.params(rows)
+            p = {k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]),
+                                                (chunk,))[:, None], jnp.float64)
+                 for k in ("mu", "fmin", "fmax", "k")}
+            r = score_chunk(g, p, jnp.asarray(data.mask[rows]))
+            r = jax.device_get(r)
+            m = hi - lo
+            f["value"][lo:hi] = r.value[:m]
+            f["status"][lo:hi] = r.status[:m]
+            f["states"][lo:hi] = r.states[:m]
+            f["n_configurations"][lo:hi] = r.n_configurations[:m]
+            f["n_solved"][lo:hi] = r.n_solved[:m]
+            if job.lam:
+                f["lam"][lo:hi] = r.lam[:m]
+            f["seconds"][c] = time.perf_counter() - t0
+            f.flush()
+            f["committed"][c] = True  # only after the chunk's rows are on disk
+            f.flush()
+            scored += 1
+            rows_now += m
+            if bar is not None:
+                bar.update(m)
+        complete = bool(np.all(f["committed"][()]))
+        status = f["status"][()]
+        secs = f["seconds"][()][todo[:scored]]
+    if bar is not None:
+        bar.close()
+    return _Scored(scored, rows_now, complete, status, secs)
+
+
+def _status_counts(status) -> dict:
+    from jaxgrasp._newton import Status
+
+    status = np.asarray(status)
+    return {Status(int(s)).name: int(np.sum(status == s)) for s in np.unique(status) if s >= 0}
+
+
+def _summary(job, done: _Scored, seconds) -> dict:
+    chunk = job.chunk
+    return {"grasps": int(done.status.shape[0]), "scored_rows": int(np.sum(done.status >= 0)),
+            "chunks_scored": done.chunks, "complete": done.complete, "seconds": seconds,
+            "grasps_per_s": done.rows / seconds if done.chunks else float("nan"),
+            # after the first chunk of this run (which compiles the program)
+            "steady_grasps_per_s": (float((done.rows - min(chunk, done.rows))
+                                          / done.seconds[1:].sum())
+                                    if done.chunks > 1 and done.seconds[1:].sum() > 0
+                                    else float("nan")),
+            "status": _status_counts(done.status)}
+
+
+def _exists_error(path) -> FileExistsError:
+    return FileExistsError(f"out: {path} exists; pass resume=True (--resume) to continue it "
+                           "or overwrite=True (--overwrite) to replace it")
+
+
+def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathlib.Path:
+    """Check what of a run's output needs no database, before anything starts: the method,
+    the chunk, the suffix, and that an existing ``out`` comes with resume or overwrite."""
+    out = _check_output(out, method, chunk)
+    if out.exists() and not (resume or overwrite):
+        raise _exists_error(out)
+    return out
+
+
 def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = "paper",
           chunk: int = 256, resume: bool = False, overwrite: bool = False, params=None,
           devices=None, lam: bool = False, progress: bool = True, stop_after=None) -> dict:
@@ -159,111 +405,238 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
       grasps_per_s (this run, compilation included), steady_grasps_per_s (after this run's
       first chunk), status counts.
     """
-    import jax
-    import jax.numpy as jnp
-
-    import jaxgrasp
-    from jaxgrasp import db as dbmod
-
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
-    if int(chunk) != chunk or chunk < 1:
-        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
-    out = pathlib.Path(out)
-    if out.suffix not in (".h5", ".hdf5", ".csv", ".parquet"):
-        raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")
-    if out.suffix == ".parquet":
-        _pyarrow()  # fail before any work
-    data = dbmod.read(db_path)
-    n, nc = data.n, data.nc
-    if method == "exact" and nc > jaxgrasp.EXACT_NC_LIMIT:
-        raise ValueError(f"method: exact PGR of nc = {nc} padded contacts is too large here; "
-                         "use h1 or h2")
-    if method == "h2" and not 1 <= h <= nc:
-        raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h}")
-    defaults = {**dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3), **(params or {})}
-    table = out.suffix in (".csv", ".parquet")  # written whole at the end from a checkpoint
-    ckpt = out.with_name(out.name + ".ckpt.h5") if table else out
-    n_chunks = -(-n // chunk)
-    key = _run_key(db_path, n, nc, method, h, convention, int(chunk), defaults, lam)
+    out = _check_output(out, method, chunk)
+    job = _job(db_path, method, h, convention, chunk, params, lam)
+    table = _is_table(out)
+    ckpt = _checkpoint(out)
     if out.exists() and not (resume or overwrite):
-        raise FileExistsError(f"out: {out} exists; pass resume=True (--resume) to continue it "
-                              "or overwrite=True (--overwrite) to replace it")
+        raise _exists_error(out)
     if table and out.exists() and resume:
-        return {"grasps": n, "chunks_scored": 0, "seconds": 0.0, "grasps_per_s": float("nan"),
-                "already_complete": True}
-    import h5py
-
-    if ckpt.exists() and resume:
-        with h5py.File(ckpt, "r") as f:
-            if f.attrs.get("run") != key:
-                raise ResumeError(f"out: {ckpt} was written by another run (other database or "
-                                  "options); use overwrite=True to replace it")
-    else:
-        _create(ckpt, key, n, nc, n_chunks, lam, data.object_id)
-
-    def score_chunk(g, p, m):
-        qp = jaxgrasp.QualityParams(**p)
-        if method == "pcr":
-            return jaxgrasp.pcr(g, qp, convention=convention, devices=devices, contact_mask=m)
-        return jaxgrasp.pgr(g, qp, method=method, h=h, convention=convention, devices=devices,
-                            contact_mask=m)
-
-    bar = None
+        return {"grasps": job.n, "chunks_scored": 0, "seconds": 0.0,
+                "grasps_per_s": float("nan"), "already_complete": True}
+    _open(ckpt, job, resume, slice(0, job.n))
     t_start = time.perf_counter()
-    scored = rows_now = 0
-    with h5py.File(ckpt, "r+") as f:
-        todo = np.flatnonzero(~f["committed"][()])
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=n, initial=n - min(n, sum(
-                min(chunk, n - c * chunk) for c in todo)), unit="grasp", dynamic_ncols=True,
-                desc=f"{method} {pathlib.Path(db_path).name}")
-        for c in todo:
-            if stop_after is not None and scored >= stop_after:
-                break
-            t0 = time.perf_counter()
-            lo, hi = c * chunk, min(n, (c + 1) * chunk)
-            rows = np.arange(lo, lo + chunk).clip(max=hi - 1)  # pad with copies: one program
-            g = data.grasps(rows)
-            stored = data.params(rows)
-            p = {k: jnp.asarray(np.broadcast_to(stored.get(k, defaults[k]), (chunk,))[:, None],
-                                jnp.float64) for k in ("mu", "fmin", "fmax", "k")}
-            r = score_chunk(g, p, jnp.asarray(data.mask[rows]))
-            r = jax.device_get(r)
-            m = hi - lo
-            f["value"][lo:hi] = r.value[:m]
-            f["status"][lo:hi] = r.status[:m]
-            f["states"][lo:hi] = r.states[:m]
-            f["n_configurations"][lo:hi] = r.n_configurations[:m]
-            f["n_solved"][lo:hi] = r.n_solved[:m]
-            if lam:
-                f["lam"][lo:hi] = r.lam[:m]
-            f["seconds"][c] = time.perf_counter() - t0
-            f.flush()
-            f["committed"][c] = True  # only after the chunk's rows are on disk
-            f.flush()
-            scored += 1
-            rows_now += m
-            if bar is not None:
-                bar.update(m)
-        complete = bool(np.all(f["committed"][()]))
-        status = f["status"][()]
-        secs = f["seconds"][()][todo[:scored]]
-    if bar is not None:
-        bar.close()
+    done = _score_chunks(ckpt, job, start=0, devices=devices, progress=progress,
+                         stop_after=stop_after,
+                         desc=f"{method} {pathlib.Path(db_path).name}")
     seconds = time.perf_counter() - t_start
-    if table and complete:
+    if table and done.complete:
         (_write_csv if out.suffix == ".csv" else _write_parquet)(ckpt, out)
         ckpt.unlink()
-    counts = {jaxgrasp.Status(int(s)).name: int(np.sum(status == s))
-              for s in np.unique(status) if s >= 0}
-    done_rows = int(np.sum(status >= 0))
-    return {"grasps": n, "scored_rows": done_rows, "chunks_scored": scored, "complete": complete,
-            "seconds": seconds,
-            "grasps_per_s": rows_now / seconds if scored else float("nan"),
-            # after the first chunk of this run (which compiles the program)
-            "steady_grasps_per_s": (float((rows_now - min(chunk, rows_now)) / secs[1:].sum())
-                                    if scored > 1 and secs[1:].sum() > 0 else float("nan")),
-            "status": counts}
+    return _summary(job, done, seconds)
+
+
+def _finished(out, job) -> bool:
+    """Whether ``out`` is the finished output of ``job`` (a table output cannot say whose
+    it is; it was only ever written complete)."""
+    import h5py
+
+    if _is_table(out):
+        return True
+    with h5py.File(out, "r") as f:
+        return (f.attrs.get("run") == job.key and _part_attr(f) is None
+                and bool(np.all(f["committed"][()])))
+
+
+def score_part(db_path, out, *, process_index: int, process_count: int, method: str = "exact",
+               h: int = 3, convention: str = "paper", chunk: int = 256, resume: bool = False,
+               overwrite: bool = False, params=None, devices=None, lam: bool = False,
+               progress: bool = True, stop_after=None) -> dict:
+    """Score one process's block of a database into its part file of ``out``.
+
+    The block is ``process_shard(n_chunks, process_index, process_count)`` of the chunks of
+    one process scoring everything; the part file (:func:`part_path`) has the layout of an
+    HDF5 output, with an attribute ``part`` (JSON: index, count, and the database rows
+    start, stop). Needs no ``jax.distributed``: the processes do not communicate.
+
+    Args:
+      process_index, process_count: this process, of how many.
+      resume: continue this process's part (an existing, finished ``out`` of the same run:
+        nothing to do). overwrite: replace an existing part (``out`` is replaced when the
+        parts are merged).
+      Others: as :func:`score`.
+
+    Returns:
+      :func:`score`'s summary of the part, with ``part`` (its path), ``process_index``,
+      ``process_count``; or ``already_complete`` True.
+    """
+    out = _check_output(out, method, chunk)
+    job = _job(db_path, method, h, convention, chunk, params, lam)
+    chunks = process_shard(job.n_chunks, process_index, process_count)
+    # a process beyond the last chunk gets no rows: start = stop = n
+    rows = slice(min(job.n, chunks.start * job.chunk), min(job.n, chunks.stop * job.chunk))
+    path = part_path(out, process_index, process_count)
+    if out.exists():
+        if not (resume or overwrite):
+            raise _exists_error(out)
+        if resume and not overwrite:
+            if _finished(out, job):
+                return {"grasps": rows.stop - rows.start, "chunks_scored": 0, "seconds": 0.0,
+                        "grasps_per_s": float("nan"), "already_complete": True}
+            raise ResumeError(f"out: {out} exists but is not the finished output of this run "
+                              "(other database, options, or an unfinished single-process "
+                              "run); pass --overwrite to score it again")
+    if path.exists() and not (resume or overwrite):
+        raise _exists_error(path)
+    part = dict(index=int(process_index), count=int(process_count), start=rows.start,
+                stop=rows.stop)
+    _open(path, job, resume, rows, part)
+    t_start = time.perf_counter()
+    done = _score_chunks(path, job, start=rows.start, devices=devices, progress=progress,
+                         stop_after=stop_after,
+                         desc=f"{method} {pathlib.Path(db_path).name} "
+                              f"[{process_index}/{process_count}]")
+    summary = _summary(job, done, time.perf_counter() - t_start)
+    return {**summary, "part": str(path), "process_index": int(process_index),
+            "process_count": int(process_count)}
+
+
+def score_distributed(db_path, out, **options) -> dict:
+    """Score this process's part under ``jax.distributed``; process 0 then merges.
+
+    Every process scores its part (:func:`score_part` with ``jax.process_index()`` of
+    ``jax.process_count()``) and waits at a barrier until all have; process 0 then merges the
+    parts into ``out`` (:func:`merge`, the parts removed) while the others wait at a second
+    barrier. A process whose part failed still passes both barriers, so no process waits
+    for it forever, and then raises; the merge then refuses its part. ``out`` must be on a
+    file system every process sees.
+
+    Args:
+      options: those of :func:`score`.
+
+    Returns:
+      The part's summary; process 0's has ``merged``, :func:`merge`'s summary.
+    """
+    import jax
+
+    from jaxgrasp import _distributed
+
+    index, count = jax.process_index(), jax.process_count()
+    error = summary = None
+    try:
+        summary = score_part(db_path, out, process_index=index, process_count=count, **options)
+    except Exception as err:  # noqa: BLE001  (re-raised after the barriers)
+        error = err
+    _distributed.barrier("jaxgrasp-score-parts")
+    try:
+        if index == 0 and error is None and not summary.get("already_complete"):
+            summary["merged"] = merge(out, count=count, overwrite=True)
+    finally:
+        _distributed.barrier("jaxgrasp-score-merged")
+    if error is not None:
+        raise error
+    return summary
+
+
+def _find_parts(out, count=None) -> dict:
+    """``{process_count: {process_index: path}}`` of the part files of ``out``."""
+    found = {}
+    for p in sorted(out.parent.glob(glob.escape(out.name) + ".part-*-of-*.h5")):
+        m = _PART_NAME.fullmatch(p.name[len(out.name):])
+        if m and (count is None or int(m[2]) == count):
+            found.setdefault(int(m[2]), {})[int(m[1])] = p
+    return found
+
+
+def _read_part(path, index, count):
+    """The datasets and run key of a complete part file, checked against its name."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise MergeError(f"merge: {path}: not a readable HDF5 file ({err})") from None
+    with f:
+        part = _part_attr(f) if f.attrs.get("format") == _FORMAT else None
+        if part is None or "run" not in f.attrs:
+            raise MergeError(f"merge: {path}: not a part file of `jaxgrasp score`")
+        key = f.attrs["run"]
+        run = json.loads(key)
+        want = process_shard(-(-run["n"] // run["chunk"]), index, count)
+        start, stop = (min(run["n"], c * run["chunk"]) for c in (want.start, want.stop))
+        if (part["index"], part["count"], part["start"], part["stop"]) != (
+                index, count, start, stop) or f["value"].shape[0] != stop - start:
+            raise MergeError(f"merge: {path}: holds rows {part['start']}..{part['stop']} of "
+                             f"process {part['index']} of {part['count']}, expected rows "
+                             f"{start}..{stop} of process {index} of {count}")
+        committed = f["committed"][()]
+        if not np.all(committed):
+            raise MergeError(f"merge: {path}: {int(np.sum(~committed))} of {committed.size} "
+                             f"chunks not committed; rerun process {index} with --resume")
+        arrays = {name: f[name][()] for name in f if name != "committed"}
+    if "object_id" in arrays:
+        arrays["object_id"] = np.array([x.decode() if isinstance(x, bytes) else str(x)
+                                        for x in arrays["object_id"]])
+    return key, run, start, arrays
+
+
+def merge(out, *, count: int | None = None, overwrite: bool = False,
+          keep_parts: bool = False) -> dict:
+    """Join the complete part files of ``out`` into ``out``, then remove the parts.
+
+    ``out`` (``.h5``, ``.csv`` or ``.parquet``, written atomically) is the file one process
+    scoring everything with the same options writes: the same rows and values, the same
+    ``committed`` chunks (timings aside).
+
+    Args:
+      out: the output the parts belong to; the parts are ``out``'s :func:`part_path` files.
+      count: merge the parts of this many processes (default: the only count present).
+      overwrite: replace an existing ``out``. keep_parts: do not remove the parts.
+
+    Returns:
+      A summary dict: out, parts, grasps, status counts.
+
+    Raises:
+      MergeError naming the part: none found, one missing, not committed, of another run or
+      of another process count. FileExistsError: ``out`` exists without ``overwrite``.
+    """
+    import h5py
+
+    out = pathlib.Path(out)
+    if out.suffix not in _SUFFIXES:
+        raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")
+    if out.suffix == ".parquet":
+        _pyarrow()
+    found = _find_parts(out, count)
+    if not found:
+        raise MergeError(f"merge: no part files {out.name}.part-<I>-of-"
+                         f"{count if count is not None else '<N>'}.h5 in {out.parent}")
+    if len(found) > 1:
+        (a, pa), (b, pb) = sorted(found.items())[:2]
+        raise MergeError(f"merge: {next(iter(pa.values()))} and {next(iter(pb.values()))} are "
+                         f"parts of runs of {a} and {b} processes; remove the stale ones")
+    (count, paths), = found.items()
+    for i in range(count):
+        if i not in paths:
+            raise MergeError(f"merge: {part_path(out, i, count)} is missing")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"out: {out} exists; pass --overwrite to replace it")
+    parts = []
+    for i in range(count):
+        key, run, start, arrays = _read_part(paths[i], i, count)
+        if parts and key != parts[0][0]:
+            raise MergeError(f"merge: {paths[i]} was written by another run (other database "
+                             f"or options) than {paths[0]}")
+        parts.append((key, run, start, arrays))
+    key, run = parts[0][0], parts[0][1]
+    n, nc, chunk = run["n"], run["nc"], run["chunk"]
+    object_id = (np.concatenate([a["object_id"] for *_, a in parts])
+                 if "object_id" in parts[0][3] else None)
+    status = np.concatenate([a["status"] for *_, a in parts])
+    target = _checkpoint(out)
+    with atomic_path(target) as tmp, h5py.File(tmp, "w") as f:
+        _layout(f, key, n, nc, -(-n // chunk), run["lam"], object_id)
+        for _, _, start, arrays in parts:
+            stop = start + arrays["value"].shape[0]
+            for name in RESULT_FIELDS + (("lam",) if run["lam"] else ()):
+                f[name][start:stop] = arrays[name]
+            c0 = start // chunk
+            f["seconds"][c0:c0 + arrays["seconds"].shape[0]] = arrays["seconds"]
+        f["committed"][:] = True
+    if _is_table(out):
+        (_write_csv if out.suffix == ".csv" else _write_parquet)(target, out)
+        target.unlink()
+    if not keep_parts:
+        for p in paths.values():
+            p.unlink()
+    return {"out": str(out), "parts": count, "grasps": n, "status": _status_counts(status)}
