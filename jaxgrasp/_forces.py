@@ -127,8 +127,6 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
     n_comp = jnp.sum(mask)
     if tables is None:
         Jc = jnp.einsum("ikl,ikq->ilq", B, J_blocks).reshape(3 * nc, nq)
-        KJ = (sk * sk)[:, None] * Jc
-        GKJ, JKJ = Gc @ KJ, Jc.T @ KJ
     else:
         GKJ, JKJ = unpack_tables(tables, nq)
 
@@ -153,10 +151,21 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
 
     # G_K^R w = K^(1/2) Q R^-T w ; W = (I - Q Q^T) K^(1/2) J_C with Q^T K^(1/2) J_C = R^-T GKJ
     f0 = -sk * (Q @ (Rinv.T @ w))
-    P = Rinv.T @ GKJ  # (6, nq)
-    Uq = JKJ - P.T @ P  # W^T W
+    if tables is None:
+        # W projected twice (Gram-Schmidt) and W^T W formed from it: ``JKJ - P^T P`` would
+        # cancel most of JKJ (contact motions mostly move the object) and keep eps |JKJ| of
+        # noise
+        skJ = sk[:, None] * Jc
+        P = Q.T @ skJ  # (6, nq)
+        W = skJ - Q @ P
+        W = W - Q @ (Q.T @ W)
+        Uq = W.T @ W
+    else:
+        P = Rinv.T @ GKJ  # (6, nq)
+        W = None
+        Uq = JKJ - P.T @ P  # W^T W
     Uq = 0.5 * (Uq + Uq.T)
-    return Uq + Kq, (sk, n_comp, Q, P, f0, feasible)
+    return Uq + Kq, (sk, n_comp, Q, P, W, f0, feasible)
 
 
 def maps_back(ctx, XS, J_blocks, B, rank_rtol):
@@ -169,11 +178,20 @@ def maps_back(ctx, XS, J_blocks, B, rank_rtol):
       ycols: (nz,) bool, which columns of E are used.
       feasible: bool scalar.
     """
-    sk, n_comp, Q, P, f0, feasible = ctx
+    sk, n_comp, Q, P, W, f0, feasible = ctx
     nc = B.shape[0]
     nz = XS.shape[1]
-    JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
-    M = sk[:, None] * (sk[:, None] * JXS - Q @ (P @ XS))  # spans range(P), (3nc, nz)
+    # N = (I - Q Q^T) K^(1/2) J_C X S. Formed as a difference it cancels most of
+    # K^(1/2) J_C X S (the synergies mostly move the object) and keeps a rounding residue in
+    # range(Q) of eps |J_C X S| that is no internal force; one more projection removes it,
+    # so that G E = 0 to working precision relative to E itself
+    if W is None:
+        JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
+        N = sk[:, None] * JXS - Q @ (P @ XS)
+    else:
+        N = W @ XS
+    N = N - Q @ (Q.T @ N)
+    M = sk[:, None] * N  # spans range(P), (3nc, nz)
 
     bound = jnp.max(sk) ** 2 * jnp.linalg.norm(J_blocks) * jnp.linalg.norm(XS)
     dim_internal = jnp.maximum(n_comp - 6, 0)

@@ -23,7 +23,7 @@ from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._batching import blocked_map, split, unsplit
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
-from jaxgrasp._newton import Problem, Status, minimize, minimize_batch
+from jaxgrasp._newton import Problem, Status, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._validate import ENGINE_RTOL
 from jaxgrasp._states import (
@@ -188,13 +188,18 @@ def _setup_block(pre: _Prepared, states, rank_rtol: float, pre_axis=None):
 
 def _finalize(pre: _Prepared, pb: Problem, B, feasible, res):
     """Value, forces and status of a solved configuration (unbatched)."""
+    return _finalize_flags(pre.bad, pre.invalid, pb, B, feasible, res)
+
+
+def _finalize_flags(bad, invalid, pb: Problem, B, feasible, res):
+    """:func:`_finalize` from the grasp's stand-in flags (``_Prepared.bad``, ``.invalid``)."""
     nc = B.shape[0]
-    status = jnp.where(pre.invalid, Status.INVALID, jnp.where(
-        pre.bad, Status.NONFINITE, jnp.where(feasible, res.status, Status.INFEASIBLE)))
+    status = jnp.where(invalid, Status.INVALID, jnp.where(
+        bad, Status.NONFINITE, jnp.where(feasible, res.status, Status.INFEASIBLE)))
     status = status.astype(jnp.int32)
     good = feasible & (status == Status.CONVERGED)
     value = jnp.where(feasible, 1.0 / jnp.where(feasible, res.value, 1.0), 0.0)
-    value = jnp.where(pre.bad, jnp.nan, value)
+    value = jnp.where(bad, jnp.nan, value)
     f = (pb.f0 + pb.E @ res.y).reshape(nc, 3)
     lam = jnp.einsum("ikl,il->ik", B, f).reshape(3 * nc)
     lam = jnp.where(feasible, lam, 0.0)
@@ -203,13 +208,6 @@ def _finalize(pre: _Prepared, pb: Problem, B, feasible, res):
         decrement=res.decrement / jnp.abs(res.value), grad_norm=res.grad_norm,
         feasible=feasible, good=good,
     )
-
-
-def _solve(pre: _Prepared, states, params: QualityParams):
-    """Solve one configuration ``states`` (nc,) of a prepared grasp."""
-    pb, B, feasible = _setup(pre, states, params.rank_rtol)
-    res = minimize(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
-    return _finalize(pre, pb, B, feasible, res)
 
 
 def _solve_many(pre: _Prepared, states, params: QualityParams):
@@ -260,80 +258,166 @@ def _screen(states, least_att, least_sl):
     return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
 
 
-def _search(pre, bounds, params, gen, count, chunk, prune, part, n_parts, band, found):
-    """Search the candidates ``gen(index)``, index in [0, count), whose V bound is in ``band``.
+def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams):
+    """Solve configurations ``states`` (m, nc) of the grasps ``gid`` (m,) of a batch of
+    prepared grasps (without tables), in one compacted Newton batch."""
+    def block(a):
+        g, st = a
+        p = _take(pre, g)
+        pb, B, feasible = _setup_block(p, st, params.rank_rtol, pre_axis=0)
+        return (p.bad, p.invalid), pb, B, feasible
 
-    Part ``part`` of ``n_parts`` takes the indices ``part + n_parts * j``. Candidates are
-    screened in blocks of ``4 chunk`` indices: one with fewer than six force components is
-    infeasible, one whose lower bound on V (:func:`_screen`) lies outside ``band = (lo, hi)``
-    belongs to another sweep and, with ``prune``, one whose bound exceeds the best V found so
-    far cannot be better; none of them is solved. The survivors fill a buffer of ``chunk``
-    indices that is solved in one compacted Newton batch. ``bounds`` is :func:`_bounds` of
-    ``pre``; ``found`` (a dict as returned) is the search so far; ties keep the lowest index
-    (the enumeration order).
+    flags, pb, B, feasible = blocked_map(block, (gid, states))
+    res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
+    return jax.vmap(lambda fl, p, b, f, r: _finalize_flags(fl[0], fl[1], p, b, f, r))(
+        flags, pb, B, feasible, res)
 
-    Returns a dict of the best value and index, the candidates solved, the feasible ones
-    among them, those whose solve did not converge, and the largest value those could
-    still reach.
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, found,
+            solve_chunk):
+    """Search the candidates of a batch of grasps as one work queue.
+
+    Grasp g's candidates are ``gen(g, index)``, index in [0, span[g]), and those whose V
+    bound lies in ``band = (lo, hi)`` (each (n,)) are searched. Part ``part`` of
+    ``n_parts`` takes the indices ``part + n_parts * j``. Each grasp screens its own
+    candidates in index order: one with fewer than six force components is
+    infeasible, one whose lower bound on V (:func:`_screen`) lies outside its band belongs
+    to another sweep and, with ``prune``, one whose bound exceeds the grasp's best V so far
+    cannot be better; none of them is solved. The survivors fill a buffer of up to ``chunk``
+    indices per grasp (``FIRST_ROUND`` in its first round, twice as many in each next
+    one, so that the best value found early prunes the rest). A round solves the buffers of all grasps together, compacted into
+    Newton batches of ``solve_chunk`` configurations (padding is solved only in the last
+    one), then updates each grasp's best and refills its buffer. A grasp's search therefore
+    depends on its own data only: the same candidates are solved, with the same result, as
+    when it is searched alone. ``pre`` carries the per-state tables only when the batch has
+    one grasp (shared by every candidate); otherwise each candidate's grasp is gathered.
+
+    ``bounds`` is :func:`_bounds` of ``pre`` (batched); ``found`` (a dict as returned, each
+    entry (n,)) is the search so far; ties keep the lowest index (the enumeration order).
+
+    Returns a dict of per-grasp arrays: the best value and index, the candidates solved, the
+    feasible ones among them, those whose solve did not converge, and the largest value
+    those could still reach.
     """
-    block = 4 * chunk
-    n_mine = (count - part + n_parts - 1) // n_parts
+    n = span.shape[0]
+    nc = pre.mu.shape[-1]
+    # the survivors taken do not depend on the screening block (always the first ones in
+    # index order); a large block suits one long search, a small one many short searches
+    # under vmap (each sorts its block)
+    block = 4 * chunk if n == 1 else min(4 * chunk, 4 * FIRST_ROUND)
+    take = min(block, chunk)  # survivors a block can add
+    n_mine = (span - part + n_parts - 1) // n_parts
     least_att, least_sl = bounds
-    idle = jnp.full(pre.mu.shape, DETACHED, jnp.int32)  # padding: no force, nothing to solve
+    idle = jnp.full((nc,), DETACHED, jnp.int32)  # padding: no force, nothing to solve
     slots = jnp.arange(chunk)
+    grasps = jnp.arange(n)
 
     def v_limit(best_v):
-        return jnp.where(best_v > 0, 1.0 / best_v, jnp.inf) if prune else jnp.inf
+        return jnp.where(best_v > 0, 1.0 / jnp.where(best_v > 0, best_v, 1.0),
+                         jnp.inf) if prune else jnp.full_like(best_v, jnp.inf)
 
-    def fill(cursor, limit):
-        """The next ``chunk`` survivors from ``cursor`` on: (indices, how many, cursor)."""
+    def fill_one(g, cursor, limit, quota):
+        """Grasp g's next ``quota`` (<= chunk) survivors from ``cursor`` on: (indices, how
+        many, cursor)."""
+        lo, hi = band[0][g], band[1][g]
+
         def cond(f):
             # stop when full, past the end, or when the whole band is bounded above the best
-            return (f[1] < chunk) & (f[2] < n_mine) & (band[0] <= limit)
+            return (f[1] < quota) & (f[2] < n_mine[g]) & (lo <= limit)
 
         def body(f):
-            buf, n, cur = f
+            buf, k_in, cur = f
             pos = cur + jnp.arange(block, dtype=jnp.int64)
-            valid = pos < n_mine
+            valid = pos < n_mine[g]
             idx = part + n_parts * jnp.where(valid, pos, 0)
-            possible, lb = jax.vmap(lambda st: _screen(gen(st), least_att, least_sl))(idx)
-            keep = valid & possible & (lb >= band[0]) & (lb < band[1]) & ~(lb > limit)
-            order = jnp.argsort(~keep, stable=True)[:chunk]
+            possible, lb = jax.vmap(
+                lambda i: _screen(gen(g, i), least_att[g], least_sl[g]))(idx)
+            keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb > limit)
+            order = jnp.argsort(~keep, stable=True)[:take]
             k = jnp.sum(keep)
-            room = chunk - n
-            put = slots < jnp.minimum(k, room)
-            buf = buf.at[jnp.where(put, n + slots, chunk)].set(idx[order], mode="drop")
+            room = quota - k_in
+            put = slots[:take] < jnp.minimum(k, room)
+            buf = buf.at[jnp.where(put, k_in + slots[:take], chunk)].set(idx[order],
+                                                                          mode="drop")
             cur = jnp.where(k > room, pos[order[jnp.maximum(room - 1, 0)]] + 1, cur + block)
-            return buf, n + jnp.minimum(k, room), cur
+            return buf, k_in + jnp.minimum(k, room), cur
 
         return lax.while_loop(cond, body, (jnp.zeros(chunk, jnp.int64), jnp.int64(0), cursor))
 
+    fill = jax.vmap(fill_one)
+
+    def quota(rounds):
+        # first rounds small, so that a good best value prunes the later ones early
+        return jnp.minimum(jnp.int64(chunk), FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
+
+    def solve(idx, taken):
+        """(value, feasible, good, upper estimate), each (n, chunk), of the taken slots."""
+        if n == 1:
+            states = jax.vmap(lambda i: gen(0, i))(jnp.where(taken[0], idx[0], 0))
+            pre0 = _take(pre, 0)
+            sol = _solve_many(pre0, jnp.where(taken[0][:, None], states, idle), params)
+            return tuple(x[None] for x in (sol["value"], sol["feasible"], sol["good"],
+                                           _upper_estimate(sol)))
+        size = n * chunk
+        flat = taken.reshape(size)
+        total = jnp.sum(flat)
+        # the taken slots, dense and in order (slot positions into the (n, chunk) buffers)
+        pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
+        dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
+        flat_idx = idx.reshape(size)
+        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size))
+
+        def body(c):
+            j, out = c
+            rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
+            ok = rows < total
+            src = dense[jnp.minimum(rows, size - 1)]
+            g = src // chunk
+            states = jax.vmap(gen)(g, flat_idx[src])
+            sol = _solve_gathered(pre, g, jnp.where(ok[:, None], states, idle), params)
+            dst = jnp.where(ok, src, size)
+            new = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol))
+            out = tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
+            return j + 1, out
+
+        _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, body,
+                                (jnp.int64(0), out))
+        return tuple(x.reshape(n, chunk) for x in out)
+
     def cond(c):
-        return c["n"] > 0
+        return jnp.any(c["n"] > 0)
 
     def body(c):
-        idx, n = c["idx"], c["n"]
-        taken = slots < n
-        states = jax.vmap(gen)(jnp.where(taken, idx, 0))
-        sol = _solve_many(pre, jnp.where(taken[:, None], states, idle), params)
-        v = jnp.where(taken, sol["value"], -jnp.inf)
-        j = jnp.argmax(v)  # the first of the chunk's best: the lowest index
-        better = (v[j] > c["best_v"]) | ((v[j] == c["best_v"]) & (idx[j] < c["best_i"]))
-        unconv = taken & sol["feasible"] & ~sol["good"]
-        best_v = jnp.where(better, v[j], c["best_v"])
-        nxt, n_nxt, cursor = fill(c["cursor"], v_limit(best_v))
+        idx, nb = c["idx"], c["n"]
+        taken = slots[None, :] < nb[:, None]
+        value, feasible, good, upper = solve(idx, taken)
+        v = jnp.where(taken, value, -jnp.inf)
+        j = jnp.argmax(v, axis=1)  # the first of each grasp's best: the lowest index
+        vj, ij = v[grasps, j], idx[grasps, j]
+        better = (nb > 0) & ((vj > c["best_v"]) | ((vj == c["best_v"]) & (ij < c["best_i"])))
+        unconv = taken & feasible & ~good
+        best_v = jnp.where(better, vj, c["best_v"])
+        rounds = c["rounds"] + 1
+        nxt, n_nxt, cursor = fill(grasps, c["cursor"], v_limit(best_v), quota(rounds))
         return dict(
-            idx=nxt, n=n_nxt, cursor=cursor, best_v=best_v,
-            best_i=jnp.where(better, idx[j], c["best_i"]),
-            n_solved=c["n_solved"] + n,
-            n_feas=c["n_feas"] + jnp.sum(taken & sol["feasible"]),
-            n_bad=c["n_bad"] + jnp.sum(unconv),
+            idx=nxt, n=n_nxt, cursor=cursor, rounds=rounds, best_v=best_v,
+            best_i=jnp.where(better, ij, c["best_i"]),
+            n_solved=c["n_solved"] + nb,
+            n_feas=c["n_feas"] + jnp.sum(taken & feasible, axis=1),
+            n_bad=c["n_bad"] + jnp.sum(unconv, axis=1),
             bad_ub=jnp.maximum(c["bad_ub"],
-                               jnp.max(jnp.where(unconv, _upper_estimate(sol), -jnp.inf))),
+                               jnp.max(jnp.where(unconv, upper, -jnp.inf), axis=1)),
         )
 
-    idx, n, cursor = fill(jnp.int64(0), v_limit(found["best_v"]))
-    out = lax.while_loop(cond, body, dict(found, idx=idx, n=n, cursor=cursor))
+    # rounds start small only while a grasp has no best value yet
+    rounds = jnp.where(found["best_v"] > 0, 32, 0).astype(jnp.int64)
+    idx, nb, cursor = fill(grasps, jnp.zeros(n, jnp.int64), v_limit(found["best_v"]),
+                           quota(rounds))
+    out = lax.while_loop(cond, body, dict(found, idx=idx, n=nb, cursor=cursor, rounds=rounds))
     return {k: out[k] for k in found}
 
 
@@ -342,6 +426,17 @@ def _nothing_found():
     return dict(best_v=jnp.array(-jnp.inf), best_i=jnp.iinfo(jnp.int64).max, n_solved=zero,
                 n_feas=zero, n_bad=zero, bad_ub=jnp.array(-jnp.inf))
 
+
+#: configurations per compacted Newton batch when the candidates of several grasps share
+#: one queue (as the chunk of a single grasp's search)
+SOLVE_CHUNK = 1024
+
+#: candidates per grasp in its first round (before it has a best value); each later round
+#: takes twice as many, up to the chunk
+FIRST_ROUND = 32
+
+#: a grasp with more candidates than this is searched in ``N_BANDS`` sweeps
+BAND_MIN = 4 * FIRST_ROUND
 
 #: sweeps of the exact search, in increasing order of the V bound: the best configurations
 #: have low bounds, so the early sweeps find a best V that prunes most of the later ones
@@ -391,24 +486,26 @@ def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
     return ~sliding
 
 
-def _generator(nc, table, free, mask):
-    """``(gen, span, count)``: the candidates of a search, ``gen(i)`` for i in [0, span)
-    (``table`` rows, or 3^m over ``free``), ``count`` of them real candidates.
+def _batch_generator(nc, table, free, mask):
+    """``(gen, span, count)``: the candidates of the grasps of a batch, ``gen(g, i)`` for
+    grasp g and i in [0, span[g]) (``table`` rows, or 3^m over the grasp's ``free``
+    contacts), ``count[g]`` of them real candidates.
 
     Padded contacts (``mask`` False) are detached in every candidate: a table row that
     attaches or slides one is replaced by the all-detached configuration (infeasible, never
     solved) and not counted, so a padded grasp has the candidates of the unpadded one.
     """
+    n = mask.shape[0]
     if table is not None:
-        valid = jnp.all(mask[None, :] | (table == DETACHED), axis=1)
+        valid = jnp.all(mask[:, None, :] | (table[None] == DETACHED), axis=2)  # (n, rows)
         idle = jnp.full((nc,), DETACHED, jnp.int32)
-        span = jnp.int64(table.shape[0])
-        return (lambda i: jnp.where(valid[i], table[i], idle)), span, jnp.sum(valid).astype(
-            jnp.int64)
+        span = jnp.full((n,), table.shape[0], jnp.int64)
+        return ((lambda g, i: jnp.where(valid[g, i], table[i], idle)), span,
+                jnp.sum(valid, axis=1).astype(jnp.int64))
     fixed = jnp.where(mask, SLIDING, DETACHED).astype(jnp.int32)
     free = free & mask
-    count = jnp.int64(3) ** jnp.sum(free).astype(jnp.int64)
-    return (lambda i: decode_free(i, free, fixed)), count, count
+    count = jnp.int64(3) ** jnp.sum(free, axis=1).astype(jnp.int64)
+    return (lambda g, i: decode_free(i, free[g], fixed[g])), count, count
 
 
 def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev):
@@ -425,19 +522,17 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
     # what the sweeps share, once per grasp; the search itself is not differentiated (the
     # gradient of PGR is that of its best configuration, the states held fixed)
     sgrasp, sparams = lax.stop_gradient((grasp, params))
-    pre = jax.vmap(lambda g, p: _prepare(g, p, convention))(sgrasp, sparams)
+    # per-state tables pay off only when every candidate shares them (one grasp)
+    pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=n == 1))(sgrasp, sparams)
     bounds = jax.vmap(_bounds)(pre)
     shared = (pre, bounds, sparams, free, mask, table)
 
     def sweep(b, found, d, n_parts, shared):
         pre, bounds, params, free, mask, table = shared
-
-        def one(pr, bd, p, f, m, fd):
-            gen, span, _ = _generator(nc, table, f, m)
-            edges = _bands(bd, span, 4 * chunk)
-            return _search(pr, bd, p, gen, span, chunk, prune, d, n_parts,
-                           (edges[b], edges[b + 1]), fd)
-        return jax.vmap(one)(pre, bounds, params, free, mask, found)
+        gen, span, count = _batch_generator(nc, table, free, mask)
+        edges = jax.vmap(lambda bd, c: _bands(bd, c, BAND_MIN))(bounds, count)
+        return _search(pre, bounds, params, gen, span, chunk, prune, d, n_parts,
+                       (edges[:, b], edges[:, b + 1]), found, min(n * chunk, SOLVE_CHUNK))
 
     if n_dev == 1:
         def step(b, found):
@@ -459,14 +554,12 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
 
     found = lax.fori_loop(0, N_BANDS, step, found)
 
-    def finish(g, p, f, m, fd):
-        gen, _, count = _generator(nc, table, f, m)
-        states = gen(jnp.where(fd["n_solved"] > 0, fd["best_i"], 0))
-        sol = _solve(_prepare(g, p, convention, tables=False), states, p)
-        return _result(sol, states, count, fd["n_solved"], fd["n_feas"], fd["n_bad"],
-                       fd["bad_ub"] >= fd["best_v"])
-
-    return jax.vmap(finish)(grasp, params, free, mask, found)
+    # the best configurations re-solved differentiably, one compacted solve for the batch
+    gen, _, count = _batch_generator(nc, table, free, mask)
+    best = jax.vmap(gen)(jnp.arange(n), jnp.where(found["n_solved"] > 0, found["best_i"], 0))
+    sol = _solve_per_grasp(grasp, params, best, convention)
+    return jax.vmap(_result)(sol, best, count, found["n_solved"], found["n_feas"],
+                             found["n_bad"], found["bad_ub"] >= found["best_v"])
 
 
 def _flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
@@ -517,15 +610,20 @@ def _single_result(sol, states) -> QualityResult:
                    (sol["feasible"] & ~sol["good"]).astype(jnp.int64))
 
 
-def _quality_many(grasp, params, states, convention):
-    """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
+def _solve_per_grasp(grasp, params, states, convention):
+    """Solve one configuration per grasp of a batch (leading axis), one compacted solve."""
     def setup(g, p, st):
         pre = jax.vmap(lambda a, b: _prepare(a, b, convention, tables=False))(g, p)
         return (pre,) + _setup_block(pre, st, params.rank_rtol, pre_axis=0)
 
     pre, pb, B, feasible = blocked_map(lambda a: setup(*a), (grasp, params, states))
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
-    sol = jax.vmap(_finalize)(pre, pb, B, feasible, res)
+    return jax.vmap(_finalize)(pre, pb, B, feasible, res)
+
+
+def _quality_many(grasp, params, states, convention):
+    """Quality of one configuration per grasp, a batch (leading axis), one compacted solve."""
+    sol = _solve_per_grasp(grasp, params, states, convention)
     return jax.vmap(_single_result)(sol, states)
 
 
@@ -668,7 +766,8 @@ def pgr(
 
     Each contact is attached (1), sliding with normal force only (2) or detached (3)
     (Pozzi et al. 2017, Sec. III-B, Eq. (13)). Configurations are searched on the device in
-    chunks with a running best (ties: the first in MATLAB ``permn`` / ``nchoosek`` order).
+    rounds with a running best per grasp (ties: the first in MATLAB ``permn`` / ``nchoosek``
+    order); a batch of grasps shares one work queue.
     Under ``jax.grad`` the search is not differentiated: the gradient is that of the best
     configuration's quality, its states held fixed (see also :func:`pgr_smooth`).
 
@@ -683,7 +782,10 @@ def pgr(
       convention: "paper" (sliding force along the true normal, H1 rule of the paper) or
         "syngrasp" (SynGrasp 2.2: world-z sliding force; H1 also fixes forces within
         ``eta_deg`` of the normal).
-      chunk: configurations solved per vmapped batch.
+      chunk: the most candidates a grasp adds to one round of its search (its first round
+        takes ``FIRST_ROUND``, each next one twice as many). The candidates of all the
+        grasps of a batch form one queue, solved together in Newton batches of
+        ``SOLVE_CHUNK``; a grasp's result does not depend on the other grasps of its batch.
       allow_large: permit exact enumeration above ``EXACT_NC_LIMIT`` contacts.
       prune: skip the configurations whose lower bound on V shows they cannot beat the best
         found so far (exact: the result is the same; ``n_solved`` counts what was solved).
