@@ -1,6 +1,7 @@
 """jaxgrasp: grasp robustness (PCR, PGR) of underactuated compliant hands in JAX."""
 
 from jaxgrasp import _config  # noqa: F401  (float64 and XLA flags first)
+from jaxgrasp._cache import enable_compilation_cache
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
 from jaxgrasp._measures import (
@@ -34,6 +35,7 @@ __all__ = [
     "configuration_quality",
     "contact_frames",
     "design",
+    "enable_compilation_cache",
     "grasp_matrix",
     "hands",
     "internal_force_basis",

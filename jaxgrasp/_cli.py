@@ -15,55 +15,113 @@ _FLOAT32 = ("float32 is refused: the barrier coefficients of V reach 1.5e12 (k =
 
 
 def _demo(args) -> int:
+    import math
+
+    import jax
     import numpy as np
 
     import jaxgrasp
-    from jaxgrasp import hands
+    from jaxgrasp import db, hands
+    from jaxgrasp._cache import count_compilations
+
+    ncs = list(dict.fromkeys(args.nc))
+    for nc in ncs:
+        hands.reference_contacts(nc)  # an unknown nc is refused before anything compiles
+    if not 1 <= args.h <= min(ncs):
+        raise ValueError(f"--h: expected an integer in [1, {min(ncs)}] (the smallest --nc), "
+                         f"got {args.h}")
+    # Up to nc = 6 the searches compile for seconds and run for milliseconds: without XLA's
+    # optimisations the exact search of nc 3..6 compiles about 3x faster (2-core machine)
+    # and runs in 0.4 s instead of 0.05 s. Their candidates (<= 729) fill less than one
+    # chunk, so a second device gains nothing; on one device H1 also reuses the exact
+    # search's compiled program (on two, H1's free-contact mask arrives sharded and the
+    # search compiles again). Larger grasps get the library's defaults.
+    quick = max(ncs) <= 6
+    if quick:
+        jax.config.update("jax_disable_most_optimizations", True)
+    devices = 1 if quick else None
+    cached = bool(jax.config.jax_compilation_cache_dir) and jax.config.jax_enable_compilation_cache
+    span = (f"nc {ncs[0]}" if len(ncs) == 1 else
+            f"nc {ncs[0]}..{ncs[-1]}" if ncs == list(range(ncs[0], ncs[-1] + 1)) else
+            "nc " + ",".join(map(str, ncs)))
+
+    def progress(what, fn):
+        # stderr, so that stdout stays the table or the JSON
+        print(f"{what} for {span} "
+              + ("(compiled on the first run only)" if cached else "(compiling)") + " ...",
+              end="", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        with count_compilations() as seen:
+            out = jax.block_until_ready(fn())
+        dt = time.perf_counter() - t0
+        n = seen.compiled
+        note = (f"compiled {n} program{'s' * (n != 1)}" if n else
+                "read from the compilation cache" if seen.loaded else "nothing new to compile")
+        print(f" {dt:.1f} s, {note}", file=sys.stderr, flush=True)
+        return out, dt
 
     hand = hands.paradigmatic()
+    # one program for all the grasps (the kinematics' many small operations would each
+    # compile on their own outside jit); q is traced, and hand.q0 lies within the limits
+    build = jax.jit(lambda q: [hand.grasp(hands.reference_contacts(nc), q=q,
+                                          synergies=args.synergies) for nc in ncs])
+    grasps, _ = progress("reference grasps", lambda: build(hand.q0))
+    # padded to the largest nc as a database is: the padded contacts are detached in every
+    # configuration and counted nowhere, so each grasp gets the result of its unpadded self
+    padded = db.GraspDB(arrays=db.from_grasps(grasps), attrs={})
+    grasp, mask = padded.grasps(), padded.mask
     params = jaxgrasp.QualityParams(mu=args.mu, fmin=args.fmin, fmax=args.fmax, k=args.k)
-    rows = []
-    for nc in args.nc:
-        grasp = hand.grasp(hands.reference_contacts(nc), synergies=args.synergies)
-        entries = [("PCR", lambda: jaxgrasp.pcr(grasp, params, convention=args.convention))]
-        for method in ("exact", "h1", "h2"):
-            entries.append((
-                f"PGR {method}" + (f" (h={args.h})" if method == "h2" else ""),
-                lambda m=method: jaxgrasp.pgr(grasp, params, method=m, h=args.h,
-                                              eta_deg=args.eta, convention=args.convention),
-            ))
-        for name, fn in entries:
-            t0 = time.perf_counter()
-            r = fn()
-            r.value.block_until_ready()
-            dt = time.perf_counter() - t0
-            rows.append(dict(
-                nc=nc, measure=name, value=float(r.value), states=np.asarray(r.states).tolist(),
-                status=jaxgrasp.Status(int(r.status)).name, configurations=int(r.n_configurations),
-                solved=int(r.n_solved), feasible=int(r.n_feasible), seconds=dt,
-            ))
-    if args.figure:
-        from jaxgrasp import plot
+    common = dict(convention=args.convention, devices=devices, contact_mask=mask)
+    methods = [("PCR", lambda: jaxgrasp.pcr(grasp, params, **common))]
+    for method in ("exact", "h1", "h2"):
+        methods.append((
+            f"PGR {method}" + (f" (h={args.h})" if method == "h2" else ""),
+            lambda m=method: jaxgrasp.pgr(grasp, params, method=m, h=args.h,
+                                          eta_deg=args.eta, **common),
+        ))
 
-        plot.demo_figure(rows, args.figure)
-    if args.json:
-        json.dump(rows, sys.stdout, indent=1)
-        print()
-    else:
+    if not args.json:
         print(f"jaxgrasp {jaxgrasp.__version__}: paradigmatic hand, {args.synergies} synergies, "
               f"mu={args.mu}, fmin={args.fmin}, fmax={args.fmax}, k={args.k}, "
               f"convention={args.convention}")
         print(f"{'nc':>3}  {'measure':<14} {'value':>14}  {'best states':<20} {'status':<10} "
-              f"{'configs':>8} {'solved':>8} {'feasible':>8} {'time [s]':>9}")
-        for r in rows:
-            st = "".join(str(s) for s in r["states"])
-            print(f"{r['nc']:>3}  {r['measure']:<14} {r['value']:>14.6g}  {st:<20} "
-                  f"{r['status']:<10} {r['configurations']:>8} {r['solved']:>8} "
-                  f"{r['feasible']:>8} "
-                  f"{r['seconds']:>9.2f}")
+              f"{'configs':>8} {'solved':>8} {'feasible':>8} {'time [s]':>9}", flush=True)
+    rows = []
+    for name, fn in methods:
+        r, dt = progress(name, fn)
+        value, states, status = (np.asarray(x) for x in (r.value, r.states, r.status))
+        conf, solved, feas = (np.asarray(x) for x in (r.n_configurations, r.n_solved,
+                                                      r.n_feasible))
+        batch = []
+        for i, nc in enumerate(ncs):
+            v = float(value[i])
+            batch.append(dict(
+                nc=nc, measure=name, value=v if math.isfinite(v) else None,
+                states=states[i, :nc].tolist(),  # the real contacts come first
+                status=jaxgrasp.Status(int(status[i])).name, configurations=int(conf[i]),
+                solved=int(solved[i]), feasible=int(feas[i]), seconds=dt,
+            ))
+        rows += batch
+        if not args.json:
+            for j, row in enumerate(batch):
+                st = "".join(str(s) for s in row["states"])
+                v = "nan" if row["value"] is None else f"{row['value']:.6g}"
+                t = f"{dt:>9.2f}" if j == 0 else ""
+                print(f"{row['nc']:>3}  {row['measure']:<14} {v:>14}  {st:<20} "
+                      f"{row['status']:<10} {row['configurations']:>8} {row['solved']:>8} "
+                      f"{row['feasible']:>8} {t}", flush=True)
+    if args.figure:
+        from jaxgrasp import plot
+
+        plot.demo_figure(rows, args.figure, convention=args.convention)
+    if args.json:
+        json.dump(rows, sys.stdout, indent=1, allow_nan=False)
+        print()
+    else:
         print("states: 1 attached, 2 sliding, 3 detached; solved: the configurations the "
               "search had to solve (the others are infeasible by counting or bounded below "
-              "the best); feasible: of those; time includes compilation")
+              "the best); feasible: of those; time: one call for all nc of a method, "
+              "compilation included")
         if args.figure:
             print(f"figure: {args.figure}")
     return EXIT_OK if all(r["status"] in ("CONVERGED", "INFEASIBLE") for r in rows) \
@@ -157,7 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo", help="PCR and PGR (exact, H1, H2) of the paradigmatic hand's reference grasps",
         description="PCR and PGR (exact, H1, H2) of the built-in paradigmatic hand's reference "
-                    "grasps (Pozzi et al. 2017, Sec. IV).",
+                    "grasps (Pozzi et al. 2017, Sec. IV): each measure for all --nc in one "
+                    "call, its rows printed when it is done. The first run compiles (about "
+                    "20 s on 2 cores for nc 3..6; nc <= 6 compiles without XLA's "
+                    "optimisations); the compiled programs are cached (JAXGRASP_CACHE_DIR, "
+                    "'off' to disable), so later runs take a few seconds. "
+                    "--figure PATH also draws the results; no figure by default.",
     )
     demo.add_argument("--nc", type=int, nargs="+", default=[3, 4, 5, 6],
                       help="reference grasps by number of contacts (3 4 5 6 8 9 10 12 15)")
@@ -169,9 +232,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--fmin", type=float, default=1.0)
     demo.add_argument("--fmax", type=float, default=30.0)
     demo.add_argument("--k", type=float, default=1e-3, help="barrier margin")
-    demo.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    demo.add_argument("--figure", default="jaxgrasp-demo.png",
-                      help="bar chart of the results (default jaxgrasp-demo.png; '' for none)")
+    demo.add_argument("--json", action="store_true",
+                      help="print JSON instead of a table (strict: a NaN value is null)")
+    demo.add_argument("--figure", default=None, metavar="PATH",
+                      help="write a bar chart of the results to PATH (.png, .pdf, .svg); "
+                           "default: no figure")
     demo.set_defaults(func=_demo)
 
     sc = sub.add_parser(
@@ -262,6 +327,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         args = parser.parse_args(["demo"] + list(argv or sys.argv[1:]))
+    if args.command != "bench":
+        # the command owns its process: later runs reuse its compiled programs. The
+        # benchmarks measure compilation, so they compile.
+        import jaxgrasp
+
+        jaxgrasp.enable_compilation_cache()
     try:
         return args.func(args)
     except (ValueError, OSError) as err:  # bad options or files: a message, not a traceback

@@ -74,25 +74,64 @@ def results_figure(results, out, labels=None):
     return _save(fig, out)
 
 
-def demo_figure(rows, out):
+def demo_figure(rows, out, convention=None):
     """Bar chart of the ``jaxgrasp demo`` rows (PCR and PGR exact / H1 / H2 per nc, log
-    scale), saved atomically to ``out``; returns the path."""
+    scale), saved atomically to ``out``; returns the path.
+
+    A log axis has no place for 0: an INFEASIBLE result (value 0) is marked with an x and
+    the word "infeasible" at the foot of its slot instead of a bar, a missing value (None or
+    NaN: INVALID, NONFINITE) with "n/a". The legend sits beside the axes, so it covers no
+    bar; the title names the convention.
+
+    Args:
+      rows: dicts with ``nc``, ``measure``, ``value`` and ``status`` (the demo's rows).
+      out: figure path (the extension picks the format).
+      convention: "paper" or "syngrasp", named in the title (None: not named).
+    """
     plt = _pyplot()
     ncs = sorted({r["nc"] for r in rows})
     measures = list(dict.fromkeys(r["measure"] for r in rows))
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(ncs), 3.4))
+    cell = {(r["nc"], r["measure"]): r for r in rows}
+    finite = [float(r["value"]) for r in rows
+              if r["value"] is not None and np.isfinite(r["value"]) and r["value"] > 0]
+    top = max(finite, default=1.0) * 3.0
+    foot = min(min(finite, default=1.0) / 100.0, top / 1e4)
+    fig, ax = plt.subplots(figsize=(2.8 + 1.4 * len(ncs), 3.4), layout="constrained")
     width = 0.8 / len(measures)
     for j, m in enumerate(measures):
-        vals = [next((r["value"] for r in rows if r["nc"] == nc and r["measure"] == m),
-                     np.nan) for nc in ncs]
-        ax.bar(np.arange(len(ncs)) + (j - (len(measures) - 1) / 2) * width, _floor(vals),
-               width=width, label=m)
+        color = f"C{j}"
+        xs = np.arange(len(ncs)) + (j - (len(measures) - 1) / 2) * width
+        for x, nc in zip(xs, ncs):
+            r = cell.get((nc, m))
+            if r is None:
+                continue
+            v = r["value"]
+            if v is not None and np.isfinite(v) and v > 0:
+                ax.bar(x, v - foot, bottom=foot, width=width, color=color)
+                continue
+            infeasible = r.get("status") == "INFEASIBLE" or v == 0
+            ax.plot(x, foot * 3.0, marker="x" if infeasible else "o", mfc="none", ms=7,
+                    mew=1.5, color=color, ls="none")
+            ax.text(x, foot * 9.0, "infeasible" if infeasible else "n/a", rotation=90,
+                    rotation_mode="anchor", ha="left", va="center", fontsize=7, color=color)
     ax.set_xticks(np.arange(len(ncs)), [f"nc = {nc}" for nc in ncs])
     ax.set_yscale("log")
+    ax.set_ylim(foot, top)
     ax.set_ylabel("robustness 1/V")
-    ax.set_title("paradigmatic hand, reference grasps", fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    title = "paradigmatic hand, reference grasps"
+    if convention:
+        title += f", {convention} convention"
+    ax.set_title(title, fontsize=9)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=f"C{j}", label=m) for j, m in enumerate(measures)]
+    handles.append(Line2D([], [], marker="x", color="0.3", ls="none",
+                          label="infeasible (value 0)"))
+    if any(r["value"] is None or not np.isfinite(r["value"]) for r in rows):
+        handles.append(Line2D([], [], marker="o", mfc="none", color="0.3", ls="none",
+                              label="n/a (no value)"))
+    fig.legend(handles=handles, loc="outside right upper", fontsize=7, frameon=False)
     return _save(fig, out)
 
 

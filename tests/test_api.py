@@ -8,7 +8,8 @@ import jaxgrasp
 PUBLIC = [
     "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "SMOOTH_NC_LIMIT",
     "SmoothResult", "Status", "all_configurations", "configuration_quality", "contact_frames",
-    "design", "grasp_matrix", "hands", "internal_force_basis", "make_grasp", "measures", "objects",
+    "design", "enable_compilation_cache", "grasp_matrix", "hands", "internal_force_basis",
+    "make_grasp", "measures", "objects",
     "pcr", "pgr",
     "pgr_smooth", "process_shard", "validate",
 ]

@@ -1,0 +1,61 @@
+"""`jaxgrasp demo`: one padded batch per measure gives each grasp its own result."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import jaxgrasp
+
+LABELS = {"PCR": None, "PGR exact": "exact", "PGR h1": "h1", "PGR h2 (h=3)": "h2"}
+
+
+def _demo(*args, cache):
+    env = dict(os.environ, JAXGRASP_CACHE_DIR=str(cache))
+    r = subprocess.run([sys.executable, "-m", "jaxgrasp", "demo", "--nc", "3", "4",
+                        "--convention", "syngrasp", *args],
+                       capture_output=True, text=True, env=env, cwd=cache.parent, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+def _strict(text):
+    def refuse(token):
+        raise AssertionError(f"not strict JSON: {token}")
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.timeout(900)
+def test_demo_batch_equals_per_nc_calls(tmp_path, ref_grasps):
+    fig = tmp_path / "demo.png"
+    r = _demo("--json", "--figure", fig, cache=tmp_path / "cache")
+    rows = _strict(r.stdout)
+    assert [(x["measure"], x["nc"]) for x in rows] == [(m, nc) for m in LABELS for nc in (3, 4)]
+    for label in LABELS:
+        assert f"{label} for nc 3..4 (compiled on the first run only) ..." in r.stderr
+    for row in rows:
+        grasp, method = ref_grasps[row["nc"]], LABELS[row["measure"]]
+        # the calls of test_reference_values (one compiled program each per session)
+        ref = (jaxgrasp.pcr(grasp, convention="syngrasp") if method is None else
+               jaxgrasp.pgr(grasp, method=method, h=3, convention="syngrasp"))
+        # the padded contact of nc = 3 is dropped from the states
+        assert row["states"] == ref.states.tolist(), row
+        assert row["status"] == jaxgrasp.Status(int(ref.status)).name
+        assert row["configurations"] == int(ref.n_configurations)
+        # the demo compiles nc <= 6 without XLA's optimisations: rounding differs
+        assert row["value"] == pytest.approx(float(ref.value), rel=1e-8), row
+    assert fig.stat().st_size > 5_000
+
+    # the second run reads every search from the cache, and prints the table
+    r = _demo(cache=tmp_path / "cache")
+    for label in LABELS:
+        line = next(x for x in r.stderr.splitlines() if x.startswith(f"{label} for nc 3..4"))
+        assert line.endswith(("read from the compilation cache", "nothing new to compile")), line
+    table = [x.split() for x in r.stdout.splitlines() if x[:3].strip() in ("3", "4")]
+    assert [(int(x[0]), x[2] if x[1] == "PGR" else x[1]) for x in table] == \
+        [(nc, m) for m in ("PCR", "exact", "h1", "h2") for nc in (3, 4)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "demo.png"]  # no default
