@@ -7,7 +7,9 @@ Usage (from the repository root):
     python benchmarks/run.py --nc 12 15 --only pgr_scaling --out /tmp/bench   # a part
 
 Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png}, ideas.{md,csv} (the
-exact search with bound pruning and device sharding switched off and on) and machine.md.
+exact search with bound pruning and device sharding switched off and on), db_scoring.{md,csv}
+(``jaxgrasp score`` on example databases, see benchmarks/db_scoring.py; ``--baseline REF``
+scores them with git revision REF side by side) and machine.md.
 Times exclude compilation (reported separately: first call minus the median of the runs);
 each time is the median of --repeats runs. The SciPy baseline is SynGrasp's algorithm
 (per-configuration Nelder-Mead, TolX = TolFun = 1e-3, y0 = 0.5) on the same model, timed on
@@ -28,6 +30,7 @@ import time
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))  # the independent NumPy/SciPy reference
+sys.path.insert(0, str(HERE))  # the sibling scripts (db_scoring)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -239,8 +242,12 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scipy-sample", type=int, default=200)
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
-    ap.add_argument("--only", nargs="+", choices=("pgr_scaling", "ideas", "pcr_throughput"),
+    ap.add_argument("--only", nargs="+",
+                    choices=("pgr_scaling", "ideas", "pcr_throughput", "db_scoring"),
                     help="run only these parts of the suite")
+    ap.add_argument("--baseline", default=None,
+                    help="db_scoring: also score with the package of this git revision, side "
+                         "by side")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.quick:
@@ -248,13 +255,19 @@ def main(argv=None):
     else:
         ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12, 15], [1, 10, 100, 1000, 10000, 100000]
     (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
-    parts = args.only or ("pgr_scaling", "ideas", "pcr_throughput")
+    parts = args.only or ("pgr_scaling", "ideas", "pcr_throughput", "db_scoring")
     if "pgr_scaling" in parts:
         pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
     if "ideas" in parts:
         ideas(4 if args.quick else 12, args.repeats, args.out)
     if "pcr_throughput" in parts:
         pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
+    if "db_scoring" in parts:
+        import db_scoring
+
+        n = 256 if args.quick else 20000
+        rows, _ = db_scoring.run(args.out, n, min(n, 2000), args.baseline, args.quick)
+        write(rows, args.out / "db_scoring")
 
 
 if __name__ == "__main__":
