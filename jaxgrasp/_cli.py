@@ -217,9 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="PCR and PGR (exact, H1, H2) of the built-in paradigmatic hand's reference "
                     "grasps (Pozzi et al. 2017, Sec. IV): each measure for all --nc in one "
                     "call, its rows printed when it is done. The first run compiles (about "
-                    "20 s on 2 cores for nc 3..6; nc <= 6 compiles without XLA's "
+                    "22 s of CPU time for nc 3..6; nc <= 6 compiles without XLA's "
                     "optimisations); the compiled programs are cached (JAXGRASP_CACHE_DIR, "
-                    "'off' to disable), so later runs take a few seconds. "
+                    "'off' to disable), so later runs take about half as long. "
                     "--figure PATH also draws the results; no figure by default.",
     )
     demo.add_argument("--nc", type=int, nargs="+", default=[3, 4, 5, 6],
