@@ -126,8 +126,9 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
         compilation_cache.reset_cache()
         jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_enable_compilation_cache", True)
-    # every program: a small eager op loads faster than it compiles, and the programs that
-    # matter (the searches) are large but compile in a few seconds
+    # every program: JAX's default keeps only those that compiled for 1 s or more, but the
+    # many small ones of eager code (a hand's kinematics, the measures' preparation) add up
+    # and read back faster than they compile (the demo's grasps: 3.6 -> 2.3 s of CPU time)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return folder
