@@ -128,7 +128,8 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
     jax.config.update("jax_enable_compilation_cache", True)
     # every program: JAX's default keeps only those that compiled for 1 s or more, but the
     # many small ones of eager code (a hand's kinematics, the measures' preparation) add up
-    # and read back faster than they compile (the demo's grasps: 3.6 -> 2.3 s of CPU time)
+    # and read back faster than they compile (the four reference grasps built eagerly: 3.6
+    # -> 2.3 s of CPU time)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return folder
