@@ -31,7 +31,7 @@ def _demo(args) -> int:
         raise ValueError(f"--h: expected an integer in [1, {min(ncs)}] (the smallest --nc), "
                          f"got {args.h}")
     # Up to nc = 6 the searches compile for seconds and run for milliseconds: without XLA's
-    # optimisations the exact search of nc 3..6 compiles about 3x faster (2-core machine)
+    # optimisations the exact search of nc 3..6 compiles 2-3x faster (2-core machine)
     # and runs in 0.4 s instead of 0.05 s. Their candidates (<= 729) fill less than one
     # chunk, so a second device gains nothing; on one device H1 also reuses the exact
     # search's compiled program (on two, H1's free-contact mask arrives sharded and the
@@ -109,7 +109,7 @@ def _demo(args) -> int:
                 t = f"{dt:>9.2f}" if j == 0 else ""
                 print(f"{row['nc']:>3}  {row['measure']:<14} {v:>14}  {st:<20} "
                       f"{row['status']:<10} {row['configurations']:>8} {row['solved']:>8} "
-                      f"{row['feasible']:>8} {t}", flush=True)
+                      f"{row['feasible']:>8} {t}".rstrip(), flush=True)
     if args.figure:
         from jaxgrasp import plot
 
