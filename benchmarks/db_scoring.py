@@ -45,7 +45,7 @@ def make_db(package_root, path, n, nc_range, seed=0):
     subprocess.run([sys.executable, "-m", "jaxgrasp", "example-db", str(path), "--n", str(n),
                     "--nc-min", str(nc_range[0]), "--nc-max", str(nc_range[1]),
                     "--seed", str(seed)], check=True, env=_env(package_root),
-                   capture_output=True)
+                   capture_output=True, cwd=pathlib.Path(path).parent)
 
 
 def score(package_root, db, out, method, timeout):
@@ -53,8 +53,9 @@ def score(package_root, db, out, method, timeout):
     cmd = [sys.executable, "-m", "jaxgrasp", "score", str(db), "--out", str(out),
            "--method", method, "--quiet", "--overwrite"]
     t0 = time.perf_counter()
+    # cwd outside both trees: ``python -m`` puts the working directory first on sys.path
     proc = subprocess.run(cmd, env=_env(package_root), capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, cwd=pathlib.Path(out).parent)
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 3):
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
@@ -140,7 +141,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny databases")
     args = ap.parse_args(argv)
     if args.quick:
-        args.n, args.n_baseline = 256, 256
+        args.n, args.n_baseline = 600, 600
     sys.path.insert(0, str(HERE))
     import run as suite
 

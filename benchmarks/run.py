@@ -265,7 +265,7 @@ def main(argv=None):
     if "db_scoring" in parts:
         import db_scoring
 
-        n = 256 if args.quick else 20000
+        n = 600 if args.quick else 20000
         rows, _ = db_scoring.run(args.out, n, min(n, 2000), args.baseline, args.quick)
         write(rows, args.out / "db_scoring")
 

@@ -837,6 +837,10 @@ def pgr(
                                        n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
+            if not isinstance(free, jax.core.Tracer):
+                # the PCR's output is sharded over the devices; uncommitted like the exact
+                # search's inputs, H1 shares its compiled program
+                free = jnp.asarray(jax.device_get(free))
         res = _pgr_enumerate(flat, fparams, free, mask, convention, min(int(chunk), 3**nc),
                              bool(prune), n_dev)
     return _unflatten(res, batch)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import pathlib
+import tempfile
 
 import numpy as np
 import pytest
@@ -12,6 +14,10 @@ import jaxgrasp  # noqa: F401  (float64 and the XLA flags)
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# the command-line tests run `jaxgrasp` in subprocesses, which enable the compilation cache:
+# one private cache for the test session, never the user's
+os.environ.setdefault("JAXGRASP_CACHE_DIR", tempfile.mkdtemp(prefix="jaxgrasp-test-cache-"))
 
 REFERENCE = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference"
 
