@@ -310,10 +310,8 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             bar = tqdm(total=n, initial=n - min(n, sum(
                 min(chunk, n - c * chunk) for c in todo)), unit="grasp", dynamic_ncols=True,
                 desc=desc)
-        for c in todo:
-            if stop_after is not None and scored >= stop_after:
-                break
-            t0 = time.perf_counter()
+        def dispatch(c):
+            """Start chunk c on the devices (JAX returns before the result is computed)."""
             lo, hi = c * chunk, min(n, (c + 1) * chunk)
             # pad with copies of the last row: one compiled program for every chunk
             rows = start + np.arange(lo, lo + chunk).clip(max=hi - 1)
@@ -322,7 +320,10 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             p = {k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]),
                                                 (chunk,))[:, None], jnp.float64)
                  for k in ("mu", "fmin", "fmax", "k")}
-            r = score_chunk(g, p, jnp.asarray(data.mask[rows]))
+            return c, lo, hi, score_chunk(g, p, jnp.asarray(data.mask[rows]))
+
+        def commit(item, t0):
+            c, lo, hi, r = item
             r = jax.device_get(r)
             m = hi - lo
             f["value"][lo:hi] = r.value[:m]
@@ -336,6 +337,26 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             f.flush()
             f["committed"][c] = True  # only after the chunk's rows are on disk
             f.flush()
+            return m
+
+        if stop_after is not None:
+            todo = todo[:stop_after]
+        # the next chunk is read and started before the previous one is written, so that the
+        # host's work overlaps the devices'; chunks are still committed one by one, in order
+        pending = None
+        t0 = time.perf_counter()
+        for c in todo:
+            item = dispatch(c)
+            if pending is not None:
+                m = commit(pending, t0)
+                t0 = time.perf_counter()
+                scored += 1
+                rows_now += m
+                if bar is not None:
+                    bar.update(m)
+            pending = item
+        if pending is not None:
+            m = commit(pending, t0)
             scored += 1
             rows_now += m
             if bar is not None:
