@@ -258,12 +258,30 @@ def _screen(states, least_att, least_sl):
     return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
 
 
-def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams):
+def _restrict(pre: _Prepared, idx) -> _Prepared:
+    """The prepared grasp of contacts ``idx`` only (unbatched, no tables)."""
+    return dataclasses.replace(
+        pre, G_blocks=pre.G_blocks[:, idx], J_blocks=pre.J_blocks[idx], B=pre.B[idx],
+        kc=pre.kc[idx], nu=pre.nu[idx], mask=pre.mask[idx], mu=pre.mu[idx],
+        fmin=pre.fmin[idx], fmax=pre.fmax[idx], k=pre.k[idx], normals=pre.normals[idx])
+
+
+def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active=None):
     """Solve configurations ``states`` (m, nc) of the grasps ``gid`` (m,) of a batch of
-    prepared grasps (without tables), in one compacted Newton batch."""
+    prepared grasps (without tables), in one compacted Newton batch.
+
+    With ``n_active`` (every configuration has at most that many non-detached contacts,
+    e.g. H2's h), each is solved on its non-detached contacts only: a detached contact
+    transmits no force and adds no term to V (whose mean is over the active contacts), so
+    the problem is the same with fewer rows.
+    """
     def block(a):
         g, st = a
         p = _take(pre, g)
+        if n_active is not None:
+            sub = jnp.argsort(st == DETACHED, axis=1, stable=True)[:, :n_active]
+            p = jax.vmap(_restrict)(p, sub)
+            st = jnp.take_along_axis(st, sub, axis=1)
         pb, B, feasible = _setup_block(p, st, params.rank_rtol, pre_axis=0)
         return (p.bad, p.invalid), pb, B, feasible
 
@@ -278,7 +296,7 @@ def _take(tree, idx):
 
 
 def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, found,
-            solve_chunk):
+            solve_chunk, n_active=None):
     """Search the candidates of a batch of grasps as one work queue.
 
     Grasp g's candidates are ``gen(g, index)``, index in [0, span[g]), and those whose V
@@ -294,7 +312,9 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     one), then updates each grasp's best and refills its buffer. A grasp's search therefore
     depends on its own data only: the same candidates are solved, with the same result, as
     when it is searched alone. ``pre`` carries the per-state tables only when the batch has
-    one grasp (shared by every candidate); otherwise each candidate's grasp is gathered.
+    one grasp (shared by every candidate); otherwise each candidate's grasp is gathered
+    (its non-detached contacts only when ``n_active`` bounds their number, see
+    :func:`_solve_gathered`).
 
     ``bounds`` is :func:`_bounds` of ``pre`` (batched); ``found`` (a dict as returned, each
     entry (n,)) is the search so far; ties keep the lowest index (the enumeration order).
@@ -378,7 +398,8 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             src = dense[jnp.minimum(rows, size - 1)]
             g = src // chunk
             states = jax.vmap(gen)(g, flat_idx[src])
-            sol = _solve_gathered(pre, g, jnp.where(ok[:, None], states, idle), params)
+            sol = _solve_gathered(pre, g, jnp.where(ok[:, None], states, idle), params,
+                                  n_active)
             dst = jnp.where(ok, src, size)
             new = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol))
             out = tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
@@ -508,7 +529,8 @@ def _batch_generator(nc, table, free, mask):
     return (lambda g, i: decode_free(i, free[g], fixed[g])), count, count
 
 
-def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev):
+def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
+               n_active=None):
     """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
 
     The sweeps (bands of the V bound) run one after the other; in each, every device
@@ -532,7 +554,8 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
         gen, span, count = _batch_generator(nc, table, free, mask)
         edges = jax.vmap(lambda bd, c: _bands(bd, c, BAND_MIN))(bounds, count)
         return _search(pre, bounds, params, gen, span, chunk, prune, d, n_parts,
-                       (edges[:, b], edges[:, b + 1]), found, min(n * chunk, SOLVE_CHUNK))
+                       (edges[:, b], edges[:, b + 1]), found, min(n * chunk, SOLVE_CHUNK),
+                       n_active)
 
     if n_dev == 1:
         def step(b, found):
@@ -659,10 +682,14 @@ def _all_attached(mask):
     return jnp.where(mask, ATTACHED, DETACHED).astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
-def _pgr_table(grasp, params, table, mask, convention, chunk, prune, n_dev):
+@functools.partial(jax.jit,
+                   static_argnames=("convention", "chunk", "prune", "n_dev", "n_active"))
+def _pgr_table(grasp, params, table, mask, convention, chunk, prune, n_dev, n_active=None):
+    """The search over the rows of ``table``; ``n_active``: the most non-detached contacts of
+    a row (H2: h), or None."""
     free = jnp.zeros(grasp.points.shape[:2], bool)
-    return _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev)
+    return _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
+                      n_active)
 
 
 @functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
@@ -827,8 +854,10 @@ def pgr(
     n = flat.points.shape[0]
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, int(h)))
+        # each H2 candidate is solved on its h attached contacts (the others are detached)
         res = _pgr_table(flat, fparams, table, mask, convention,
-                         min(int(chunk), table.shape[0]), bool(prune), n_dev)
+                         min(int(chunk), table.shape[0]), bool(prune), n_dev,
+                         int(h) if h < nc else None)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
