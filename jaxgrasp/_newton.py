@@ -54,7 +54,8 @@ _N_LONG = 3  # trials longer than the Newton step: 64, 16, 4 (minima far away, f
 _SHRINK = 0.25
 _ARMIJO = 1e-4
 _MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
-_START_SCALES = jnp.array([1.0, 0.0, 0.25, 0.5, 2.0, 4.0])
+_START_SCALES = np.array([1.0, 0.0, 0.25, 0.5, 2.0, 4.0, 0.0625])
+_APEX = 1e-9  # a contact force below this times (k + the largest force) is at its apex
 
 
 @jax.tree_util.register_dataclass
@@ -162,18 +163,45 @@ def _functions(pb: Problem, rtol):
     return full, line, direction, status_of
 
 
+def off_apex(pb: Problem, y):
+    """Whether no active contact that y moves has its force at the apex of its cone at y.
+
+    At ``f_i = 0`` V is not differentiable (``|f_i|`` in sigma_2 and sigma_3 has a kink), and
+    :func:`jaxgrasp._cost.contact_terms` takes ``f_hat = 0`` there and drops the curvature
+    ``d1 / |f_i|``: the Newton step is then no descent direction (it is long along the
+    directions whose curvature is only that dropped term, and every trial length increases
+    V), and a force of rounding size makes that curvature so large that the decrement
+    passes the convergence test away from the optimum. A zero wrench gives f0 = 0, so y = 0
+    puts every contact there. Contacts whose force no y changes (their rows of E are zero)
+    do not count: their terms are constant.
+    """
+    nc = pb.nu.shape[0]
+    f = (pb.f0 + pb.E @ y).reshape(nc, 3)
+    r2 = jnp.sum(f * f, -1)
+    moves = jnp.any(pb.E.reshape(nc, -1) != 0, -1)
+    tol = _APEX * (pb.k + jnp.sqrt(jnp.max(r2)))
+    return jnp.all(~(pb.active & moves) | (r2 > tol * tol))
+
+
 def init_state(pb: Problem, rtol) -> _State:
     """Newton state at the start point (unbatched).
 
     The start is the best (lowest V) of the least-squares point of :func:`start_point` and
-    its multiples 0, 1/4, 1/2, 2, 4: six cost evaluations that shorten the slowest solves
-    (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side).
+    its multiples 0, 1/4, 1/2, 2, 4, 1/16 that are off the apex of every cone
+    (:func:`off_apex`; all of them if none is): seven cost evaluations that shorten the
+    slowest solves (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side for the first
+    six). Under a zero wrench the multiple 0 is the apex of every contact; 1/16 stands in
+    for it as a start of low forces (it takes fewer Newton steps than the apex start did
+    where that start converged: docs/model.md, Convergence).
     """
     full, line, direction, status_of = _functions(pb, rtol)
     y_ls = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
-    # the least-squares point and scalings of it: keep the one of lowest V
-    scales = _START_SCALES.astype(y_ls.dtype)
-    y = scales[jnp.argmin(jax.vmap(line(jnp.zeros_like(y_ls), y_ls))(scales))] * y_ls
+    # the least-squares point and scalings of it: keep the one of lowest V off the apex
+    scales = jnp.asarray(_START_SCALES, y_ls.dtype)
+    V0 = jax.vmap(line(jnp.zeros_like(y_ls), y_ls))(scales)
+    ok = jax.vmap(lambda s: off_apex(pb, s * y_ls))(scales)
+    ok = ok | ~jnp.any(ok)
+    y = scales[jnp.argmin(jnp.where(ok, V0, jnp.inf))] * y_ls
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
     return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))
