@@ -10,6 +10,10 @@ others set to zero, so every synergy count of a contact count shares one compile
 and one batched call (zero columns add nothing to range(P), the controllable internal
 forces: the values equal those of ``hand.grasp(contacts, synergies=n)``, tested).
 
+A compiled program of a contact count is used by no later contact count, so :func:`sweep`
+releases the programs (:func:`release_programs`) after each one: a process that runs every
+sweep of the paper holds one contact count's programs at a time (docs/paper.md, "Memory").
+
 Example:
   >>> from jaxgrasp import paper
   >>> rows = paper.sweep([3], synergies=[1, 3], methods=["pcr"])
@@ -19,6 +23,8 @@ Example:
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import time
 from collections.abc import Sequence
 
@@ -29,7 +35,8 @@ import jaxgrasp
 from jaxgrasp import hands, measures
 from jaxgrasp._newton import Status
 
-__all__ = ["PAPER_IV_B", "claims", "grasp_batch", "section_iv_b", "sigma_min_table", "sweep"]
+__all__ = ["PAPER_IV_B", "claims", "grasp_batch", "release_programs", "section_iv_b",
+           "sigma_min_table", "sweep"]
 
 #: Sec. IV-B of the paper, 3 synergies: nc -> (PGR_H2 with h = 3, PGR without heuristics)
 PAPER_IV_B = {9: (32.50, 49.65), 10: (32.78, 56.72), 12: (32.80, 64.64)}
@@ -47,6 +54,24 @@ def _method(m):
     return m, {}
 
 
+def release_programs() -> None:
+    """Drop every compiled JAX program of the process and return the freed heap to the system.
+
+    ``jax.clear_caches()`` (all of the process's programs, not only those of jaxgrasp: the next
+    call of any of them compiles again), a garbage collection that frees the executables, and,
+    where the C library has it (glibc), ``malloc_trim(0)``: without it the pages that the
+    compilations freed stay in the allocator's arenas and the resident size keeps the sum of
+    every program compiled so far.
+    """
+    jax.clear_caches()
+    gc.collect()
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (AttributeError, OSError, TypeError):
+        return
+    trim(0)
+
+
 def grasp_batch(nc: int, synergies: Sequence[int], hand=None):
     """The reference grasp with ``nc`` contacts, once per synergy count: a batched Grasp
     whose S has ``max(synergies)`` columns, the ones beyond each count set to zero."""
@@ -59,16 +84,17 @@ def grasp_batch(nc: int, synergies: Sequence[int], hand=None):
     return batch.replace(S=S)
 
 
-def _score(batch, method, kw, params, convention):
+def _score(batch, method, kw, params, convention, devices=None):
     if method is None:
-        return jaxgrasp.pcr(batch, params, convention=convention)
+        return jaxgrasp.pcr(batch, params, convention=convention, devices=devices)
     return jaxgrasp.pgr(batch, params, method=method, convention=convention,
-                        allow_large=True, **kw)
+                        allow_large=True, devices=devices, **kw)
 
 
 def sweep(ncs: Sequence[int], synergies: Sequence[int] = range(1, 16),
           mus: Sequence[float] = (0.8,), methods: Sequence[str] = ("pcr", "exact"),
-          convention: str = "paper", one_by_one_above: int = 10, hand=None) -> list[dict]:
+          convention: str = "paper", one_by_one_above: int = 10, hand=None,
+          release: bool = True) -> list[dict]:
     """Score the reference grasps for every (nc, method, mu, synergy count).
 
     Args:
@@ -78,8 +104,13 @@ def sweep(ncs: Sequence[int], synergies: Sequence[int] = range(1, 16),
       methods: from "pcr", "exact", "h1", "h2" (h = 3), "h2-4" (h = 4).
       convention: "paper" or "syngrasp".
       one_by_one_above: exact searches of more contacts than this run one grasp at a time
-        (a batched exact search at nc = 12, 15 would hold every grasp's buffers at once).
+        (a batched exact search at nc = 12, 15 would hold every grasp's buffers at once),
+        each on one device: spread over two CPU devices, one grasp's search holds more
+        memory the longer it runs, until the call returns (3 GB more at nc = 15), and on one
+        device it does not, for up to 1.4x the time (docs/paper.md, "Memory").
       hand: the hand (default the paradigmatic one).
+      release: call :func:`release_programs` after each contact count (which also drops the
+        caller's compiled programs).
 
     Returns:
       One dict per result: nc, nz, mu, method, convention, value, status (name), states
@@ -97,7 +128,8 @@ def sweep(ncs: Sequence[int], synergies: Sequence[int] = range(1, 16),
         params = jaxgrasp.QualityParams(mu=mu_arr)
         for m in methods:
             method, kw = _method(m)
-            if method == "exact" and nc > one_by_one_above:
+            one_by_one = method == "exact" and nc > one_by_one_above
+            if one_by_one:
                 parts = [(jax.tree_util.tree_map(lambda x: x[i:i + 1], batch),
                           params.replace(mu=mu_arr[i:i + 1])) for i in range(len(grid))]
             else:
@@ -105,7 +137,7 @@ def sweep(ncs: Sequence[int], synergies: Sequence[int] = range(1, 16),
             out = []
             for b, p in parts:
                 t0 = time.perf_counter()
-                r = _score(b, method, kw, p, convention)
+                r = _score(b, method, kw, p, convention, 1 if one_by_one else None)
                 r = jax.tree_util.tree_map(np.asarray, r)
                 dt = (time.perf_counter() - t0) / len(r.value)
                 out += [(r, i, dt) for i in range(len(r.value))]
@@ -116,6 +148,8 @@ def sweep(ncs: Sequence[int], synergies: Sequence[int] = range(1, 16),
                     states="".join(map(str, r.states[i].tolist())),
                     n_configurations=int(r.n_configurations[i]),
                     n_solved=int(r.n_solved[i]), seconds=dt))
+        if release:
+            release_programs()
     return rows
 
 

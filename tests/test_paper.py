@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -15,15 +16,26 @@ def rows():
 
 
 def test_zero_synergy_columns_equal_fewer_synergies(hand, rows):
-    # the sweep pads S with zero columns; the values are those of the first n synergies
+    # the sweep pads S with zero columns, which add no internal-force direction: the values
+    # and states are those of the first n synergies, to rounding (relative for the values of
+    # robust grasps, absolute for the PCRs of ~1e-11 that say no robust grasp exists)
     for n in (1, 2, 3):
         g = hand.grasp(hands.reference_contacts(4), synergies=n)
         for method, fn in (("pcr", jaxgrasp.pcr), ("exact", jaxgrasp.pgr)):
             r = next(r for r in rows if r["nz"] == n and r["mu"] == 0.8 and r["method"] == method)
             ref = fn(g)
-            np.testing.assert_allclose(r["value"], float(ref.value), rtol=1e-9)
+            np.testing.assert_allclose(r["value"], float(ref.value), rtol=1e-12, atol=1e-12)
             assert r["states"] == "".join(map(str, ref.states.tolist()))
             assert r["status"] == "CONVERGED"
+
+
+def test_release_programs_drops_compiled_programs():
+    traces = []
+    f = jax.jit(lambda x: traces.append(1) or x + 1)
+    f(1.0), f(2.0)
+    assert len(traces) == 1
+    paper.release_programs()
+    assert float(f(3.0)) == 4.0 and len(traces) == 2
 
 
 def test_claims_on_real_rows_and_on_a_violation(rows):
