@@ -13,6 +13,11 @@ from jax import lax
 BLOCK = 64
 
 
+def take(tree, idx):
+    """Every leaf of ``tree`` indexed by ``idx`` along its leading axis."""
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
 def split(tree, size):
     """Leading axis n -> (ceil(n / size), size), padded with copies of the first item."""
     def one(x):

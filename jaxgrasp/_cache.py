@@ -13,6 +13,16 @@ The library configures nothing on import: ``enable_compilation_cache()`` is one 
 call (the ``jaxgrasp`` command makes it for its own process). ``JAXGRASP_CACHE_DIR``
 relocates the cache, or disables it with ``off``, ``0`` or an empty value.
 
+JAX's cache still traces and lowers every program before it looks it up: for the search
+programs that is most of a second process's time (the exact search of the demo traces for
+about 2 s and loads in 0.5 s). So the measures' entry programs are also stored whole, as
+the compiled executables (``jax.experimental.serialize_executable``), in the subfolder
+``programs`` of the same folder (:func:`stored_program`). Their key covers what the
+executable depends on: the function, its static arguments, the shapes, dtypes and pytree
+structure of its inputs, the jaxgrasp source files themselves (a changed file never reuses
+an old program), the jax configuration that changes programs, ``XLA_FLAGS``, the device and
+the host's CPU.
+
 The cache is trusted code: whoever can write to the folder can make this process run
 anything. The folders are created private to the user (mode 0700).
 """
@@ -21,9 +31,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import hashlib
 import os
 import pathlib
+import pickle
+import platform
+import tempfile
 import warnings
+
+import numpy as np
 
 ENV_VAR = "JAXGRASP_CACHE_DIR"
 _OFF = ("", "0", "off", "false", "no", "none")
@@ -31,6 +48,11 @@ _OFF = ("", "0", "off", "false", "no", "none")
 # cache), and one per program read from the persistent cache
 _PROGRAM_EVENT = "/jax/core/compile/backend_compile_duration"
 _HIT_EVENT = "/jax/compilation_cache/cache_hits"
+# ours: a program read whole from the stored programs (nothing traced, lowered or compiled)
+_STORED_EVENT = "/jaxgrasp/stored_program_loaded"
+# the stored programs' folder (None: not enabled) and those already loaded in this process
+_program_dir: pathlib.Path | None = None
+_loaded: dict = {}
 
 
 def version_key(jaxgrasp_version: str, jax_version: str, jaxlib_version: str) -> str:
@@ -132,7 +154,149 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
     # -> 2.3 s of CPU time)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    global _program_dir
+    programs = folder / "programs"
+    try:
+        programs.mkdir(mode=0o700, exist_ok=True)
+        _program_dir = programs
+    except OSError:
+        _program_dir = None  # JAX's cache alone
     return folder
+
+
+def release_stored_programs() -> None:
+    """Forget the stored programs loaded by this process (the files stay)."""
+    _loaded.clear()
+
+
+@functools.lru_cache(maxsize=1)
+def _environment_key() -> str:
+    """What a compiled program depends on besides its function and inputs."""
+    import jax
+
+    here = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(here.rglob("*.py")):
+        h.update(f.relative_to(here).as_posix().encode())
+        h.update(f.read_bytes())
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = "".join(sorted({ln for ln in f if ln.startswith(("model name", "flags"))}))
+    except OSError:
+        pass
+    dev = jax.local_devices()[0]
+    # every setting but the caches' and the logs' (an irrelevant one costs a compilation at
+    # worst, a missing relevant one would reuse a wrong program)
+    flags = {k: repr(v) for k, v in sorted(jax.config.values.items())
+             if not k.startswith(("jax_compilation_cache", "jax_persistent_cache", "jax_log",
+                                  "jax_explain", "jax_enable_compilation_cache"))}
+    return repr((installed_versions(), h.hexdigest(), flags, os.environ.get("XLA_FLAGS", ""),
+                 dev.platform, dev.device_kind, len(jax.local_devices()), platform.machine(),
+                 hashlib.sha256(cpu.encode()).hexdigest()))
+
+
+def _program_key(fn, args, static) -> str | None:
+    """The stored program's file name, None when ``args`` cannot use a stored program
+    (traced, or placed anywhere but on the first local device)."""
+    import jax
+
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    first = jax.local_devices()[0]
+    sig = []
+    for x in leaves:
+        if isinstance(x, jax.core.Tracer):
+            return None
+        if isinstance(x, jax.Array):
+            if x.sharding.device_set != {first}:
+                return None
+            sig.append((x.shape, str(x.dtype), bool(x.weak_type)))
+        else:
+            a = np.asarray(x)
+            sig.append((a.shape, str(a.dtype), not isinstance(x, (np.ndarray, np.generic))))
+    key = repr((fn.__module__, fn.__qualname__, sorted(static.items()), str(tree), sig,
+                _environment_key()))
+    return f"{fn.__qualname__.strip('_')}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.pkl"
+
+
+def stored_program(fn, args: tuple, **static):
+    """``fn(*args, **static)`` for a jitted ``fn`` whose static arguments are ``static``,
+    through a stored program when :func:`enable_compilation_cache` is on.
+
+    A program is stored the first time it is compiled (then JAX's cache has it too) and
+    read back by later processes without tracing, lowering or compiling. Calls under a JAX
+    transformation (traced arguments), with inputs placed on another device, with more
+    than one device (``n_dev``), or with the cache off go through ``fn`` as usual; so does
+    any program that cannot be serialized.
+    """
+    folder = _program_dir
+    if folder is None or static.get("n_dev", 1) != 1:
+        return fn(*args, **static)
+    name = _program_key(fn, args, static)
+    if name is None:
+        return fn(*args, **static)
+    compiled = _loaded.get(name)
+    if compiled is None:
+        compiled = _read_program(folder / name)
+        if compiled is None:
+            import jax.monitoring as monitoring
+
+            hits = []
+
+            def on_event(event, **kwargs):
+                if event == _HIT_EVENT:
+                    hits.append(event)
+
+            monitoring.register_event_listener(on_event)
+            try:
+                compiled = fn.trace(*args, **static).lower().compile()
+            finally:
+                monitoring.unregister_event_listener(on_event)
+            # only a program compiled here is stored: one read from JAX's cache serializes
+            # without some of its functions (jaxlib 0.10.2: "Function ... not found" when the
+            # stored copy runs). Any cache hit meanwhile, of any thread, counts.
+            if not hits:
+                _write_program(folder / name, compiled)
+        _loaded[name] = compiled
+    return compiled(*args)
+
+
+def _read_program(path: pathlib.Path):
+    import jax
+    import jax.monitoring as monitoring
+    from jax.experimental import serialize_executable
+
+    try:
+        with open(path, "rb") as f:
+            payload, in_tree, out_tree = pickle.load(f)
+        compiled = serialize_executable.deserialize_and_load(
+            payload, in_tree, out_tree, execution_devices=jax.local_devices()[:1])
+    except FileNotFoundError:
+        return None
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: compile anew, replace it
+        with contextlib.suppress(OSError):
+            path.unlink()
+        return None
+    monitoring.record_event(_STORED_EVENT)
+    return compiled
+
+
+def _write_program(path: pathlib.Path, compiled) -> None:
+    from jax.experimental import serialize_executable
+
+    try:
+        blob = pickle.dumps(serialize_executable.serialize(compiled))
+    except Exception:  # noqa: BLE001 - not serializable (e.g. constants): JAX's cache only
+        return
+    # whole or not at all: another process may read the folder meanwhile
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".pkl")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError, UnboundLocalError):
+            os.unlink(tmp)
 
 
 @dataclasses.dataclass
@@ -170,6 +334,9 @@ def count_compilations():
 
     def on_event(event, **kwargs):
         if event == _HIT_EVENT:
+            seen.loaded += 1
+        elif event == _STORED_EVENT:
+            seen.programs += 1
             seen.loaded += 1
 
     monitoring.register_event_duration_secs_listener(on_duration)

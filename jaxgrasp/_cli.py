@@ -15,14 +15,18 @@ _FLOAT32 = ("float32 is refused: the barrier coefficients of V reach 1.5e12 (k =
 
 
 def _demo(args) -> int:
+    import concurrent.futures
+    import contextlib
+    import functools
     import math
+    import threading
 
     import jax
     import numpy as np
 
     import jaxgrasp
     from jaxgrasp import db, hands
-    from jaxgrasp._cache import count_compilations
+    from jaxgrasp._cache import count_compilations, stored_program
 
     ncs = list(dict.fromkeys(args.nc))
     for nc in ncs:
@@ -45,27 +49,33 @@ def _demo(args) -> int:
             f"nc {ncs[0]}..{ncs[-1]}" if ncs == list(range(ncs[0], ncs[-1] + 1)) else
             "nc " + ",".join(map(str, ncs)))
 
-    def progress(what, fn):
+    def start(what):
         # stderr, so that stdout stays the table or the JSON
         print(f"{what} for {span} "
               + ("(compiled on the first run only)" if cached else "(compiling)") + " ...",
               end="", file=sys.stderr, flush=True)
+
+    def timed(fn):
         t0 = time.perf_counter()
-        with count_compilations() as seen:
-            out = jax.block_until_ready(fn())
-        dt = time.perf_counter() - t0
-        n = seen.compiled
-        note = (f"compiled {n} program{'s' * (n != 1)}" if n else
-                "read from the compilation cache" if seen.loaded else "nothing new to compile")
-        print(f" {dt:.1f} s, {note}", file=sys.stderr, flush=True)
-        return out, dt
+        out = jax.block_until_ready(fn())
+        return out, time.perf_counter() - t0
 
     hand = hands.paradigmatic()
+
     # one program for all the grasps (the kinematics' many small operations would each
-    # compile on their own outside jit); q is traced, and hand.q0 lies within the limits
-    build = jax.jit(lambda q: [hand.grasp(hands.reference_contacts(nc), q=q,
-                                          synergies=args.synergies) for nc in ncs])
-    grasps, _ = progress("reference grasps", lambda: build(hand.q0))
+    # compile on their own outside jit), stored whole like the measures' programs; q is
+    # traced, and hand.q0 lies within the limits
+    @functools.partial(jax.jit, static_argnames=("ncs", "synergies"))
+    def build(hand, q, ncs, synergies):
+        return [hand.grasp(hands.reference_contacts(nc), q=q, synergies=synergies)
+                for nc in ncs]
+
+    stack = contextlib.ExitStack()
+    counted = stack.enter_context(count_compilations())  # every thread's, to the table's end
+    start("reference grasps")
+    grasps, dt = timed(lambda: stored_program(build, (hand, hand.q0), ncs=tuple(ncs),
+                                              synergies=args.synergies))
+    print(f" {dt:.1f} s", file=sys.stderr, flush=True)
     # padded to the largest nc as a database is: the padded contacts are detached in every
     # configuration and counted nowhere, so each grasp gets the result of its unpadded self
     padded = db.GraspDB(arrays=db.from_grasps(grasps), attrs={})
@@ -86,9 +96,28 @@ def _demo(args) -> int:
               f"convention={args.convention}")
         print(f"{'nc':>3}  {'measure':<14} {'value':>14}  {'best states':<20} {'status':<10} "
               f"{'configs':>8} {'solved':>8} {'feasible':>8} {'time [s]':>9}", flush=True)
+    # On one device, H2's search (which shares no program with the others) is traced and
+    # compiled on a second thread (XLA compiles a program on one core) while PCR, exact and
+    # H1 (which reuses the programs of both) run in turn on the first; the rows are still
+    # printed in order. Programs that span several devices run one at a time.
+    futures = {name: concurrent.futures.Future() for name, _ in methods}
+
+    def run_in_turn(names):
+        for name in names:
+            try:
+                futures[name].set_result(timed(dict(methods)[name]))
+            except BaseException as err:  # noqa: BLE001 - raised again by the main thread
+                futures[name].set_exception(err)
+
+    names = [name for name, _ in methods]
+    for group in (names[:-1], names[-1:]) if quick else (names,):
+        # daemon threads: Ctrl-C ends the command without waiting for a compilation
+        threading.Thread(target=run_in_turn, args=(group,), daemon=True).start()
     rows = []
-    for name, fn in methods:
-        r, dt = progress(name, fn)
+    for name, _ in methods:
+        start(name)
+        r, dt = futures[name].result()
+        print(f" {dt:.1f} s", file=sys.stderr, flush=True)
         value, states, status = (np.asarray(x) for x in (r.value, r.states, r.status))
         conf, solved, feas = (np.asarray(x) for x in (r.n_configurations, r.n_solved,
                                                       r.n_feasible))
@@ -110,6 +139,11 @@ def _demo(args) -> int:
                 print(f"{row['nc']:>3}  {row['measure']:<14} {v:>14}  {st:<20} "
                       f"{row['status']:<10} {row['configurations']:>8} {row['solved']:>8} "
                       f"{row['feasible']:>8} {t}".rstrip(), flush=True)
+    stack.close()
+    n = counted.compiled
+    print(f"programs: {n} compiled" + (f", {counted.loaded} read from the compilation cache"
+                                       if counted.loaded else ""),
+          file=sys.stderr, flush=True)
     if args.figure:
         from jaxgrasp import plot
 
@@ -121,7 +155,7 @@ def _demo(args) -> int:
         print("states: 1 attached, 2 sliding, 3 detached; solved: the configurations the "
               "search had to solve (the others are infeasible by counting or bounded below "
               "the best); feasible: of those; time: one call for all nc of a method, "
-              "compilation included")
+              "compilation included (H2's call runs beside the others)")
         if args.figure:
             print(f"figure: {args.figure}")
     return EXIT_OK if all(r["status"] in ("CONVERGED", "INFEASIBLE") for r in rows) \

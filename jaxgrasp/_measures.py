@@ -21,7 +21,8 @@ from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
 from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._batching import blocked_map, split, unsplit
+from jaxgrasp._batching import blocked_map, split, take, unsplit
+from jaxgrasp._cache import stored_program
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, Status, minimize_batch
 from jaxgrasp._params import QualityParams
@@ -277,7 +278,7 @@ def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active
     """
     def block(a):
         g, st = a
-        p = _take(pre, g)
+        p = take(pre, g)
         if n_active is not None:
             sub = jnp.argsort(st == DETACHED, axis=1, stable=True)[:, :n_active]
             p = jax.vmap(_restrict)(p, sub)
@@ -289,10 +290,6 @@ def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active
     res = minimize_batch(pb, rtol=params.newton_rtol, max_steps=params.max_steps)
     return jax.vmap(lambda fl, p, b, f, r: _finalize_flags(fl[0], fl[1], p, b, f, r))(
         flags, pb, B, feasible, res)
-
-
-def _take(tree, idx):
-    return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
 def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, found,
@@ -307,11 +304,11 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     to another sweep and, with ``prune``, one whose bound exceeds the grasp's best V so far
     cannot be better; none of them is solved. The survivors fill a buffer of up to ``chunk``
     indices per grasp (``FIRST_ROUND`` in its first round, twice as many in each next
-    one, so that the best value found early prunes the rest). A round solves the buffers of all grasps together, compacted into
-    Newton batches of ``solve_chunk`` configurations (padding is solved only in the last
-    one), then updates each grasp's best and refills its buffer. A grasp's search therefore
-    depends on its own data only: the same candidates are solved, with the same result, as
-    when it is searched alone. ``pre`` carries the per-state tables only when the batch has
+    one, so that the best value found early prunes the rest). A round solves the buffers
+    of all grasps together, compacted into Newton batches of ``solve_chunk``
+    configurations (padding is solved only in the last one), then updates each grasp's
+    best and refills its buffer. A grasp's search therefore depends on its own data only:
+    the same candidates are solved, with the same result, as when it is searched alone. ``pre`` carries the per-state tables only when the batch has
     one grasp (shared by every candidate); otherwise each candidate's grasp is gathered
     (its non-detached contacts only when ``n_active`` bounds their number, see
     :func:`_solve_gathered`).
@@ -329,7 +326,7 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     # index order); a large block suits one long search, a small one many short searches
     # under vmap (each sorts its block)
     block = 4 * chunk if n == 1 else min(4 * chunk, 4 * FIRST_ROUND)
-    take = min(block, chunk)  # survivors a block can add
+    adds = min(block, chunk)  # survivors a block can add
     n_mine = (span - part + n_parts - 1) // n_parts
     least_att, least_sl = bounds
     idle = jnp.full((nc,), DETACHED, jnp.int32)  # padding: no force, nothing to solve
@@ -357,11 +354,11 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             possible, lb = jax.vmap(
                 lambda i: _screen(gen(g, i), least_att[g], least_sl[g]))(idx)
             keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb > limit)
-            order = jnp.argsort(~keep, stable=True)[:take]
+            order = jnp.argsort(~keep, stable=True)[:adds]
             k = jnp.sum(keep)
             room = quota - k_in
-            put = slots[:take] < jnp.minimum(k, room)
-            buf = buf.at[jnp.where(put, k_in + slots[:take], chunk)].set(idx[order],
+            put = slots[:adds] < jnp.minimum(k, room)
+            buf = buf.at[jnp.where(put, k_in + slots[:adds], chunk)].set(idx[order],
                                                                           mode="drop")
             cur = jnp.where(k > room, pos[order[jnp.maximum(room - 1, 0)]] + 1, cur + block)
             return buf, k_in + jnp.minimum(k, room), cur
@@ -372,13 +369,14 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
 
     def quota(rounds):
         # first rounds small, so that a good best value prunes the later ones early
-        return jnp.minimum(jnp.int64(chunk), FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
+        return jnp.minimum(jnp.int64(chunk),
+                           FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
 
     def solve(idx, taken):
         """(value, feasible, good, upper estimate), each (n, chunk), of the taken slots."""
         if n == 1:
             states = jax.vmap(lambda i: gen(0, i))(jnp.where(taken[0], idx[0], 0))
-            pre0 = _take(pre, 0)
+            pre0 = take(pre, 0)
             sol = _solve_many(pre0, jnp.where(taken[0][:, None], states, idle), params)
             return tuple(x[None] for x in (sol["value"], sol["feasible"], sol["good"],
                                            _upper_estimate(sol)))
@@ -771,8 +769,9 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
     flat, fparams, batch, mask = _flatten(grasp, params, contact_mask)
-    return _unflatten(_quality_batched(flat, fparams, _all_attached(mask), convention,
-                                       int(chunk), _n_devices(devices)), batch)
+    return _unflatten(stored_program(_quality_batched, (flat, fparams, _all_attached(mask)),
+                                     convention=convention, chunk=int(chunk),
+                                     n_dev=_n_devices(devices)), batch)
 
 
 def pgr(
@@ -820,7 +819,8 @@ def pgr(
       contact_mask: optional (..., nc) bools, False for padding: a grasp stored with fewer
         real contacts than nc (a database padded to a common nc). Padded contacts are
         detached in every configuration and counted nowhere, whatever data they hold, so
-        the result (``n_configurations`` included) equals that of the unpadded grasp and mixed batches share one program.
+        the result (``n_configurations`` included) equals that of the unpadded grasp and
+        mixed batches share one program.
 
     Returns:
       A :class:`QualityResult` of the best configuration.
@@ -855,23 +855,24 @@ def pgr(
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, int(h)))
         # each H2 candidate is solved on its h attached contacts (the others are detached)
-        res = _pgr_table(flat, fparams, table, mask, convention,
-                         min(int(chunk), table.shape[0]), bool(prune), n_dev,
-                         int(h) if h < nc else None)
+        res = stored_program(_pgr_table, (flat, fparams, table, mask), convention=convention,
+                             chunk=min(int(chunk), table.shape[0]), prune=bool(prune),
+                             n_dev=n_dev, n_active=int(h) if h < nc else None)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            pcr_res = _quality_batched(flat, fparams, _all_attached(mask), convention, 1024,
-                                       n_dev)
+            pcr_res = stored_program(_quality_batched, (flat, fparams, _all_attached(mask)),
+                                     convention=convention, chunk=1024, n_dev=n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
             if not isinstance(free, jax.core.Tracer):
                 # the PCR's output is sharded over the devices; uncommitted like the exact
                 # search's inputs, H1 shares its compiled program
                 free = jnp.asarray(jax.device_get(free))
-        res = _pgr_enumerate(flat, fparams, free, mask, convention, min(int(chunk), 3**nc),
-                             bool(prune), n_dev)
+        res = stored_program(_pgr_enumerate, (flat, fparams, free, mask),
+                             convention=convention, chunk=min(int(chunk), 3**nc),
+                             prune=bool(prune), n_dev=n_dev)
     return _unflatten(res, batch)
 
 

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxgrasp._batching import blocked_vmap
+from jaxgrasp._batching import blocked_vmap, take
 from jaxgrasp._cost import barrier_cost, contact_terms, cost_of
 from jaxgrasp._linalg import spd_solve
 
@@ -303,10 +303,6 @@ def minimize(pb: Problem, *, rtol, max_steps) -> NewtonResult:
     return _minimize(pb, rtol, max_steps)
 
 
-def _take(tree, idx):
-    return jax.tree_util.tree_map(lambda x: x[idx], tree)
-
-
 def _where_rows(rows, new, old):
     """Per leading index, ``new`` where ``rows`` (bool (n,)) else ``old`` (pytrees)."""
     return jax.tree_util.tree_map(
@@ -364,22 +360,22 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
         # refill the free slots with the next pending problems, in order
         free = done | ~live
         new = nxt + jnp.cumsum(free) - 1
-        take = free & (new < n_pending)
-        idx = jnp.where(free, jnp.where(take, new, n), idx)
-        live = jnp.where(free, take, live)
+        refill = free & (new < n_pending)
+        idx = jnp.where(free, jnp.where(refill, new, n), idx)
+        live = jnp.where(free, refill, live)
         src = jnp.minimum(idx, n - 1)
-        slot_pb = _where_rows(take, _take(pb, src), slot_pb)
-        slot_st = _where_rows(take, _take(queue, src), slot_st)
+        slot_pb = _where_rows(refill, take(pb, src), slot_pb)
+        slot_st = _where_rows(refill, take(queue, src), slot_st)
         nxt = jnp.minimum(nxt + jnp.sum(free), n_pending)
         return idx, live, slot_pb, slot_st, nxt, out
 
     # the queue: pending problems first (those stopped at their start never enter a slot)
     order = jnp.argsort(stopped(states), stable=True)
     n_pending = jnp.sum(~stopped(states))
-    pb, queue = _take(pb, order), _take(states, order)
+    pb, queue = take(pb, order), take(states, order)
     idx = jnp.arange(R)
     live = idx < n_pending
-    carry = (jnp.where(live, idx, n), live, _take(pb, idx), _take(queue, idx),
+    carry = (jnp.where(live, idx, n), live, take(pb, idx), take(queue, idx),
              jnp.minimum(n_pending, R), queue)
     idx, live, slot_pb, slot_st, _, out = lax.while_loop(cond, body, carry)
 
@@ -387,7 +383,7 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
     # of ``drain`` slots: a step of the full pool costs several times one of the small pool
     keep = jnp.argsort(~live, stable=True)[:drain]
     d_idx, d_live0 = idx[keep], live[keep]
-    d_pb = _take(slot_pb, keep)
+    d_pb = take(slot_pb, keep)
 
     def drain_body(c):
         d_live, d_st = c
@@ -395,10 +391,10 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
         return d_live & ~stopped(d_st), d_st
 
     _, d_st = lax.while_loop(lambda c: jnp.any(c[0]), drain_body,
-                             (d_live0, _take(slot_st, keep)))
+                             (d_live0, take(slot_st, keep)))
     out = jax.tree_util.tree_map(
         lambda x, u: x.at[jnp.where(d_live0, d_idx, n)].set(u, mode="drop"), out, d_st)
-    return finish(_take(out, jnp.argsort(order)))
+    return finish(take(out, jnp.argsort(order)))
 
 
 @_minimize_batch.defjvp

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp import _config  # noqa: F401
 
@@ -44,7 +46,10 @@ class QualityParams:
     def __post_init__(self):
         for name in ("mu", "fmin", "fmax", "k"):
             v = getattr(self, name)
-            if not isinstance(v, jax.core.Tracer):
+            # only values are converted: JAX rebuilds pytrees with other leaves too (tracers,
+            # shape specs, the argument descriptions of ahead-of-time lowering)
+            if isinstance(v, (numbers.Number, list, tuple, np.ndarray, np.generic, jax.Array)) \
+                    and not isinstance(v, jax.core.Tracer):
                 arr = jnp.asarray(v)
                 if arr.dtype in (jnp.float32, jnp.float16, jnp.bfloat16):
                     raise TypeError(f"{name}: got dtype {arr.dtype}; jaxgrasp needs float64")

@@ -61,9 +61,13 @@ def release_programs() -> None:
     call of any of them compiles again), a garbage collection that frees the executables, and,
     where the C library has it (glibc), ``malloc_trim(0)``: without it the pages that the
     compilations freed stay in the allocator's arenas and the resident size keeps the sum of
-    every program compiled so far.
+    every program compiled so far. The stored programs this process loaded
+    (:func:`jaxgrasp.enable_compilation_cache`) are dropped too.
     """
+    from jaxgrasp._cache import release_stored_programs
+
     jax.clear_caches()
+    release_stored_programs()
     gc.collect()
     try:
         trim = ctypes.CDLL(None).malloc_trim

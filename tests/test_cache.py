@@ -69,8 +69,9 @@ _SCRIPT = textwrap.dedent("""
         grasp = jaxgrasp.make_grasp(points, normals, rng.normal(size=(9, 6)),
                                     rng.normal(size=(6, 2)))
         value = float(jaxgrasp.pcr(grasp, devices=1).value)
+    stored = {p.name: p.stat().st_size for p in (folder / "programs").iterdir()}
     print(json.dumps(dict(folder=str(folder), value=value, programs=seen.programs,
-                          loaded=seen.loaded, compiled=seen.compiled)))
+                          loaded=seen.loaded, compiled=seen.compiled, stored=stored)))
 """)
 
 
@@ -98,6 +99,38 @@ def test_second_process_compiles_nothing(tmp_path):
     assert second["programs"] > 0 and second["compiled"] == 0, second
     assert second["loaded"] == second["programs"]
     assert _files(second["folder"]) == written
+    # the PCR's program is stored whole (read back without tracing or compiling)
+    [name] = first["stored"]
+    assert name.startswith("quality_batched-") and second["stored"] == first["stored"]
+
+    # a damaged stored program is dropped; the next process compiles it from JAX's cache
+    # and does not store that copy (a program read from JAX's cache serializes incomplete)
+    path = pathlib.Path(first["folder"]) / "programs" / name
+    path.write_bytes(b"not a program")
+    third = _run(env)
+    assert third["value"] == first["value"] and third["compiled"] == 0
+    assert third["stored"] == {}
+    fourth = _run(env)
+    assert fourth["value"] == first["value"] and fourth["compiled"] == 0
+
+
+def test_stored_program_key():
+    """Shapes and static arguments pick the program; traced inputs or inputs placed on
+    another device never use a stored one."""
+    from jaxgrasp._cache import _program_key
+
+    fn = jax.jit(lambda x, n: x * n, static_argnames="n")
+    x = jax.numpy.ones(3)
+    key = _program_key(fn, (x,), dict(n=2))
+    assert key == _program_key(fn, (jax.numpy.zeros(3),), dict(n=2))
+    assert key != _program_key(fn, (x,), dict(n=3))
+    assert key != _program_key(fn, (jax.numpy.ones(4),), dict(n=2))
+    assert key != _program_key(fn, (jax.numpy.ones(3, int),), dict(n=2))
+    seen = []
+    jax.vmap(lambda y: seen.append(_program_key(fn, (y,), dict(n=2))) or y)(x[:, None])
+    assert seen == [None]
+    if len(jax.local_devices()) > 1:
+        assert _program_key(fn, (jax.device_put(x, jax.local_devices()[1]),), dict(n=2)) is None
 
 
 @pytest.mark.timeout(300)

@@ -50,11 +50,9 @@ def test_demo_batch_equals_per_nc_calls(tmp_path, ref_grasps):
         assert row["value"] == pytest.approx(float(ref.value), rel=1e-8), row
     assert fig.stat().st_size > 5_000
 
-    # the second run reads every search from the cache, and prints the table
+    # the second run reads every program from the cache, and prints the table
     r = _demo(cache=tmp_path / "cache")
-    for label in LABELS:
-        line = next(x for x in r.stderr.splitlines() if x.startswith(f"{label} for nc 3..4"))
-        assert line.endswith(("read from the compilation cache", "nothing new to compile")), line
+    assert "programs: 0 compiled, " in r.stderr, r.stderr
     table = [x.split() for x in r.stdout.splitlines() if x[:3].strip() in ("3", "4")]
     assert [(int(x[0]), x[2] if x[1] == "PGR" else x[1]) for x in table] == \
         [(nc, m) for m in ("PCR", "exact", "h1", "h2") for nc in (3, 4)]
