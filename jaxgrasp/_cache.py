@@ -111,7 +111,9 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
 
     Points JAX's persistent compilation cache (``jax_compilation_cache_dir``) at a folder
     keyed by the jaxgrasp, jax and jaxlib versions (see :func:`cache_directory`) and caches
-    every program whatever its compile time and size. Call it once, early, before the first
+    every program whatever its compile time and size. The measures' programs on one device
+    are also stored whole in its subfolder ``programs`` (:func:`stored_program`), so that a
+    later process does not even trace them. Call it once, early, before the first
     computation; a later call with another folder moves the cache there. Process-wide: it
     changes ``jax.config`` for every JAX program of this process.
 

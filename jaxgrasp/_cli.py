@@ -170,8 +170,6 @@ def _score(args) -> int:
     launch = _distributed.launch_options(args.distributed, args.coordinator,
                                          args.num_processes, args.process_id)
     params = {k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")}
-    if args.chunk is None:
-        args.chunk = 1024 if args.method == "pcr" else 256
     options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
                    resume=args.resume, overwrite=args.overwrite, params=params,
                    devices=args.devices, lam=args.lam, progress=not args.quiet)
@@ -287,9 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--method", choices=("pcr", "exact", "h1", "h2"), default="exact")
     sc.add_argument("--h", type=int, default=3, help="attached contacts of H2")
     sc.add_argument("--convention", choices=("paper", "syngrasp"), default="paper")
-    sc.add_argument("--chunk", type=int, default=None,
-                    help="grasps per chunk (default 1024 for pcr, 256 for the PGR methods, "
-                         "whose chunk of grasps is one work queue of configurations)")
+    sc.add_argument("--chunk", type=int, default=1024,
+                    help="grasps per chunk (default 1024; a chunk of a PGR method is one work "
+                         "queue of configurations)")
     sc.add_argument("--resume", action="store_true", help="continue an interrupted run")
     sc.add_argument("--overwrite", action="store_true", help="replace an existing output")
     sc.add_argument("--devices", type=int, default=None, help="local devices (default all)")

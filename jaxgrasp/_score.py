@@ -404,7 +404,7 @@ def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathli
 
 
 def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = "paper",
-          chunk: int = 256, resume: bool = False, overwrite: bool = False, params=None,
+          chunk: int = 1024, resume: bool = False, overwrite: bool = False, params=None,
           devices=None, lam: bool = False, progress: bool = True, stop_after=None) -> dict:
     """Score every grasp of a database; see the module doc for the output.
 
@@ -460,7 +460,7 @@ def _finished(out, job) -> bool:
 
 
 def score_part(db_path, out, *, process_index: int, process_count: int, method: str = "exact",
-               h: int = 3, convention: str = "paper", chunk: int = 256, resume: bool = False,
+               h: int = 3, convention: str = "paper", chunk: int = 1024, resume: bool = False,
                overwrite: bool = False, params=None, devices=None, lam: bool = False,
                progress: bool = True, stop_after=None) -> dict:
     """Score one process's block of a database into its part file of ``out``.
