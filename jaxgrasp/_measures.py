@@ -259,12 +259,32 @@ def _screen(states, least_att, least_sl):
     return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
 
 
-def _restrict(pre: _Prepared, idx) -> _Prepared:
-    """The prepared grasp of contacts ``idx`` only (unbatched, no tables)."""
+def _active_first(states, h):
+    """(m, h) the first h contacts of each configuration (m, nc) with its non-detached
+    contacts first, both groups in index order: ``argsort(states == DETACHED, stable)[:, :h]``
+    without the sort (a sort of each row cost 0.9 us per H2 configuration of a power grasp;
+    this 0.15 us, one device of the 2-core machine)."""
+    active = states != DETACHED
+    n_act = jnp.sum(active, axis=1, keepdims=True)
+    c_act, c_det = jnp.cumsum(active, axis=1), jnp.cumsum(~active, axis=1)
+    cols = []
+    for j in range(h):
+        nth_active = jnp.argmax(active & (c_act == j + 1), axis=1)
+        nth_detached = jnp.argmax(~active & (c_det == j + 1 - n_act), axis=1)
+        cols.append(jnp.where(j < n_act[:, 0], nth_active, nth_detached))
+    return jnp.stack(cols, axis=1)
+
+
+def _take_restricted(pre: _Prepared, g, idx) -> _Prepared:
+    """Per row r, the prepared grasp ``g[r]`` of a batch (no tables) with its contacts
+    ``idx[r]`` (m, h) only: one gather of just those contacts, not of the whole grasp
+    and then of its contacts."""
+    at = (g[:, None], idx)
+    per_contact = {name: getattr(pre, name)[at] for name in (
+        "J_blocks", "B", "kc", "nu", "mask", "mu", "fmin", "fmax", "k", "normals")}
     return dataclasses.replace(
-        pre, G_blocks=pre.G_blocks[:, idx], J_blocks=pre.J_blocks[idx], B=pre.B[idx],
-        kc=pre.kc[idx], nu=pre.nu[idx], mask=pre.mask[idx], mu=pre.mu[idx],
-        fmin=pre.fmin[idx], fmax=pre.fmax[idx], k=pre.k[idx], normals=pre.normals[idx])
+        pre, G_blocks=jnp.moveaxis(pre.G_blocks[g[:, None], :, idx], 2, 1), Kq=pre.Kq[g],
+        KqS=pre.KqS[g], w=pre.w[g], bad=pre.bad[g], invalid=pre.invalid[g], **per_contact)
 
 
 def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active=None):
@@ -278,10 +298,11 @@ def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active
     """
     def block(a):
         g, st = a
-        p = take(pre, g)
-        if n_active is not None:
-            sub = jnp.argsort(st == DETACHED, axis=1, stable=True)[:, :n_active]
-            p = jax.vmap(_restrict)(p, sub)
+        if n_active is None:
+            p = take(pre, g)
+        else:
+            sub = _active_first(st, n_active)
+            p = _take_restricted(pre, g, sub)
             st = jnp.take_along_axis(st, sub, axis=1)
         pb, B, feasible = _setup_block(p, st, params.rank_rtol, pre_axis=0)
         return (p.bad, p.invalid), pb, B, feasible

@@ -80,3 +80,16 @@ def test_configurations_alone_and_in_a_batch_agree(batch):
             G = np.asarray(grasp_matrix(gs.points[i], gs.center[i]))
             lam = together.lam[i]
             assert np.linalg.norm(G @ lam + np.asarray(gs.w[i])) <= 1e-12 * np.linalg.norm(lam)
+
+
+def test_active_first_equals_the_stable_sort():
+    """H2's sub-problems take each configuration's non-detached contacts first."""
+    from jaxgrasp._measures import _active_first
+
+    rng = np.random.default_rng(1)
+    for nc in (1, 2, 5, 15):
+        states = rng.integers(1, 4, (300, nc))
+        states[:30] = 3  # nothing active
+        for h in range(1, nc + 1):
+            want = np.argsort(states == 3, axis=1, kind="stable")[:, :h]
+            np.testing.assert_array_equal(_active_first(jnp.asarray(states), h), want)
