@@ -5,7 +5,7 @@ controllable directions, and what its Nelder-Mead makes of them.
 
 SynGrasp 2.2 forms ``G_K^R = K G^T inv(G K G^T)`` with an explicit inverse and takes the
 range of P with the absolute tolerance ``eps * |P|_F * 1e6``; on ill-conditioned
-configurations rounding noise then counts as extra columns of E (shared/reference/README).
+configurations rounding noise then counts as extra columns of E (SynGrasp 2.2's own code).
 For every configuration of the reference grasp (syngrasp convention, 3 synergies, unit
 stiffness) this script compares that rank with the true one (``min(rank P, m - 6)``, SVD
 with a relative tolerance of 1e-9), and runs SynGrasp's Nelder-Mead (y0 = 0.5,

@@ -1,4 +1,9 @@
-"""Shared fixtures: float64 on (jaxgrasp enables it at import), reference data, grasps."""
+"""Shared fixtures: float64 on (jaxgrasp enables it at import), reference data, grasps.
+
+The reference data (``syngrasp_values``, ``grasp15_ref``) are read from tests/data/reference.json,
+the numbers the tests use from SynGrasp 2.2 for the paradigmatic hand of Pozzi, Malvezzi,
+Prattichizzo (IEEE RA-L 2017); its "source" field has the citation and
+tests/data/make_reference.py regenerates it."""
 
 from __future__ import annotations
 
@@ -19,24 +24,25 @@ jax.config.update("jax_enable_x64", True)
 # one private cache for the test session, never the user's
 os.environ.setdefault("JAXGRASP_CACHE_DIR", tempfile.mkdtemp(prefix="jaxgrasp-test-cache-"))
 
-REFERENCE = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference"
-
-
-def _load(name):
-    path = REFERENCE / name
-    if not path.exists():
-        pytest.fail(f"reference data missing: {path} (the tests need ../shared/reference/)")
-    return json.loads(path.read_text())
+REFERENCE = pathlib.Path(__file__).resolve().parent / "data" / "reference.json"
 
 
 @pytest.fixture(scope="session")
-def syngrasp_values():
-    return _load("syngrasp_values.json")
+def _reference():
+    return json.loads(REFERENCE.read_text())
 
 
 @pytest.fixture(scope="session")
-def grasp15_ref():
-    return _load("paradigmatic_grasp15.json")
+def syngrasp_values(_reference):
+    """SynGrasp 2.2's contact lists (``contacts[nc]``), its BF/H1/H2 results for nc = 3...6
+    (``values[nc][method]``) and the paper-convention values (``paper_convention``)."""
+    return _reference["syngrasp"]
+
+
+@pytest.fixture(scope="session")
+def grasp15_ref(_reference):
+    """SynGrasp's 15-contact power grasp: posture, contacts, normals, G, J, S, Kq, Kz."""
+    return _reference["grasp15"]
 
 
 @pytest.fixture(scope="session")

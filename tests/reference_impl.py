@@ -1,7 +1,7 @@
 """An independent NumPy/SciPy implementation of the PGR model, for the tests only.
 
-Written straight from the equations (Pozzi et al. 2017; SynGrasp 2.2's model as described in
-shared/reference/README.md), with none of jaxgrasp's code: explicit per-contact loops, SciPy's
+Written straight from the equations (Pozzi et al. 2017; the model of the SynGrasp 2.2 MATLAB
+toolbox, Malvezzi et al.), with none of jaxgrasp's code: explicit per-contact loops, SciPy's
 SVD-based ``null_space`` / ``orth`` / ``lstsq`` and a derivative-free optimiser.
 """
 
