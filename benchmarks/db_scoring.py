@@ -109,15 +109,18 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
                 for tree, root in trees.items():
                     db = dbs[size[tree]]
                     summary, wall, solved = score(root, db, tmp / "res.h5", method, timeout)
+                    # None (strict JSON) when one chunk gives no steady rate
+                    steady = summary["steady_grasps_per_s"]
+                    steady = float("nan") if steady is None else steady
                     row = dict(database=f"{name} nc {nc_range[0]}-{nc_range[1]}", method=method,
                                code=tree if tree == "this" else f"baseline {baseline}",
                                grasps=summary["grasps"],
-                               steady_grasps_per_s=summary["steady_grasps_per_s"],
+                               steady_grasps_per_s=steady,
                                grasps_per_s_with_compile=summary["grasps_per_s"],
                                wall_s=wall, solved=solved,
                                # solved per grasp at the steady rate
                                solved_per_s=solved / summary["grasps"]
-                               * summary["steady_grasps_per_s"],
+                               * steady,
                                status=json.dumps(summary["status"]))
                     rows.append(row)
                     print(row, flush=True)
@@ -133,7 +136,8 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=pathlib.Path, default=ROOT / "benchmarks" / "results")
+    ap.add_argument("--out", type=pathlib.Path, default=None,
+                    help="results folder (default: a new bench-<date>-<time> folder)")
     ap.add_argument("--n", type=int, default=20000, help="grasps of the random database")
     ap.add_argument("--n-baseline", type=int, default=2000,
                     help="grasps of the database the baseline scores")
@@ -145,6 +149,7 @@ def main(argv=None):
     sys.path.insert(0, str(HERE))
     import run as suite
 
+    args.out = suite.new_results_folder(args.out)
     rows, _ = run(args.out, args.n, args.n_baseline, args.baseline, args.quick)
     suite.write(rows, args.out / "db_scoring")
 

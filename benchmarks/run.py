@@ -172,6 +172,23 @@ def pcr_throughput(nc, sizes, repeats, out):
     return rows
 
 
+def new_results_folder(out=None) -> pathlib.Path:
+    """``out`` (created if needed), or by default a new folder ``bench-<date>-<time>`` of the
+    working directory: a run never replaces results it was not told to replace."""
+    if out is None:
+        import time
+
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = pathlib.Path.cwd() / f"bench-{stamp}"
+        k = 1
+        while out.exists():
+            out, k = pathlib.Path.cwd() / f"bench-{stamp}-{k}", k + 1
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"results: {out}", flush=True)
+    return out
+
+
 def write_report(out, name, text):
     """Write ``text`` to ``out/name`` (creating ``out``) and print it."""
     out = pathlib.Path(out)
@@ -241,7 +258,10 @@ def main(argv=None):
     ap.add_argument("--nc", type=int, nargs="+", help="contact counts for pgr_scaling")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scipy-sample", type=int, default=200)
-    ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
+    ap.add_argument("--out", type=pathlib.Path, default=None,
+                    help="results folder (default: a new folder bench-<date>-<time> in the "
+                         "working directory; the committed results are benchmarks/results, "
+                         "written only when named here)")
     ap.add_argument("--only", nargs="+",
                     choices=("pgr_scaling", "ideas", "pcr_throughput", "db_scoring"),
                     help="run only these parts of the suite")
@@ -249,7 +269,7 @@ def main(argv=None):
                     help="db_scoring: also score with the package of this git revision, side "
                          "by side")
     args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    args.out = new_results_folder(args.out)
     if args.quick:
         ncs, sizes, args.repeats, args.scipy_sample = args.nc or [3, 4], [1, 16], 1, 3
     else:

@@ -7,7 +7,8 @@ import json
 import sys
 import time
 
-EXIT_OK, EXIT_USAGE, EXIT_UNCONVERGED = 0, 2, 3
+EXIT_OK, EXIT_USAGE, EXIT_UNCONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+COMMANDS = ("demo", "score", "merge", "example-db", "plot", "bench")
 
 _FLOAT32 = ("float32 is refused: the barrier coefficients of V reach 1.5e12 (k = 1e-3) and "
             "its Newton system spans 24 orders of magnitude, so float32 (7 digits) loses "
@@ -162,29 +163,63 @@ def _demo(args) -> int:
         else EXIT_UNCONVERGED
 
 
-def _score(args) -> int:
-    from jaxgrasp import _distributed, _score
+def _check_score_options(args) -> None:
+    """Every option that needs no database, before any file is touched (CLI words)."""
+    import os
+
+    from jaxgrasp import _score
 
     if args.dtype != "float64":
         raise ValueError(f"--dtype: {_FLOAT32}")
+    if args.chunk < 1:
+        raise ValueError(f"--chunk: expected a positive number of grasps, got {args.chunk}")
+    if args.h < 1:
+        raise ValueError(f"--h: expected a positive number of attached contacts, got {args.h}")
+    if args.devices is not None and args.devices < 1:
+        raise ValueError(f"--devices: expected a positive number, got {args.devices}")
+    try:
+        _score.check_params({k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")})
+    except ValueError as err:
+        raise ValueError(f"--{err}") from None
+    if not os.path.exists(args.db):
+        raise FileNotFoundError(f"no such file: {args.db}")
+    _score.check_output(args.out, args.method, args.chunk, resume=args.resume,
+                        overwrite=args.overwrite)
+
+
+def _score(args) -> int:
+    import os
+
+    from jaxgrasp import _distributed, _score
+
+    _check_score_options(args)
     launch = _distributed.launch_options(args.distributed, args.coordinator,
                                          args.num_processes, args.process_id)
     params = {k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")}
     options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
                    resume=args.resume, overwrite=args.overwrite, params=params,
                    devices=args.devices, lam=args.lam, progress=not args.quiet)
-    if not launch.distributed:
-        summary = _score.score(args.db, args.out, **options)
-    else:
-        # what can be checked without the database, before the runtime starts
-        _score.check_output(args.out, args.method, args.chunk, resume=args.resume,
-                            overwrite=args.overwrite)
-        _distributed.initialize(launch)
-        try:
-            summary = _score.score_distributed(args.db, args.out, **options)
-        finally:
-            _distributed.shutdown()
-    print(json.dumps(summary), file=sys.stderr if args.quiet else sys.stdout)
+    if args.resume and not launch.distributed and not (
+            os.path.exists(args.out) or _score.checkpoint_path(args.out).exists()):
+        print(f"jaxgrasp: --resume: no earlier output {args.out}; starting a fresh run",
+              file=sys.stderr)
+    try:
+        if not launch.distributed:
+            summary = _score.score(args.db, args.out, **options)
+        else:
+            _distributed.initialize(launch)
+            try:
+                summary = _score.score_distributed(args.db, args.out, **options)
+            finally:
+                _distributed.shutdown()
+    except _score.ScoreInterrupted as stop:
+        s = stop.summary
+        print(f"jaxgrasp: interrupted: {s['scored_rows']} of {s['grasps']} grasps are "
+              f"committed to {s.get('part', args.out)}; to score the rest, run the same "
+              "command with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    # strict JSON (no NaN); stdout, or stderr with --quiet
+    print(json.dumps(summary, allow_nan=False), file=sys.stderr if args.quiet else sys.stdout)
     # process 0 of several answers for the merged output, the others for their parts
     bad = {k: v for k, v in summary.get("merged", summary).get("status", {}).items()
            if k not in ("CONVERGED", "INFEASIBLE")}
@@ -195,7 +230,7 @@ def _merge(args) -> int:
     from jaxgrasp import _score
 
     summary = _score.merge(args.out, overwrite=args.overwrite, keep_parts=args.keep_parts)
-    print(json.dumps(summary))
+    print(json.dumps(summary, allow_nan=False))
     bad = {k: v for k, v in summary["status"].items() if k not in ("CONVERGED", "INFEASIBLE")}
     return EXIT_UNCONVERGED if bad else EXIT_OK
 
@@ -217,16 +252,23 @@ def _plot(args) -> int:
     return EXIT_OK
 
 
-def _bench(args) -> int:
+def _bench(argv) -> int:
+    """``jaxgrasp bench ARGS``: benchmarks/run.py of the source tree with ARGS (its own
+    ``--help``, ``--quick``, ...)."""
     import pathlib
     import runpy
 
     script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
     if not script.exists():
-        raise ValueError("bench: the benchmark suite ships with the source tree "
-                         "(benchmarks/run.py); run it from a checkout")
-    sys.argv = [str(script)] + list(args.args)
-    runpy.run_path(str(script), run_name="__main__")
+        raise ValueError("bench: the benchmark suite is part of the source tree, not of the "
+                         "installed package: in a clone of the repository run "
+                         "`python benchmarks/run.py --help`, or install the clone with "
+                         "`pip install -e .` and run `jaxgrasp bench`")
+    sys.argv = ["jaxgrasp bench"] + list(argv)
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as done:  # argparse's --help and usage errors
+        return done.code if isinstance(done.code, int) else EXIT_USAGE
     return EXIT_OK
 
 
@@ -241,7 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxgrasp",
         description="Grasp robustness (PCR, PGR) of underactuated compliant hands. "
-                    "Exit codes: 0 ok, 2 usage error, 3 a result did not converge.",
+                    "Without a command, `jaxgrasp [options]` runs `demo` with those options. "
+                    "Exit codes: 0 ok, 2 usage error, 3 a result did not converge, 130 "
+                    "interrupted (Ctrl-C).",
     )
     sub = parser.add_subparsers(dest="command")
     demo = sub.add_parser(
@@ -251,12 +295,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "call, its rows printed when it is done. The first run compiles (about "
                     "22 s of CPU time for nc 3..6; nc <= 6 compiles without XLA's "
                     "optimisations); the compiled programs are cached (JAXGRASP_CACHE_DIR, "
-                    "'off' to disable), so later runs take about half as long. "
+                    "'off' to disable), so later runs take a few seconds. "
                     "--figure PATH also draws the results; no figure by default.",
     )
     demo.add_argument("--nc", type=int, nargs="+", default=[3, 4, 5, 6],
                       help="reference grasps by number of contacts (3 4 5 6 8 9 10 12 15)")
-    demo.add_argument("--convention", choices=("paper", "syngrasp"), default="paper")
+    demo.add_argument("--convention", choices=("paper", "syngrasp"), default="paper",
+                      help="the paper's model or SynGrasp 2.2's (default: paper)")
     demo.add_argument("--synergies", type=int, default=3, help="number of Santello synergies")
     demo.add_argument("--h", type=int, default=3, help="attached contacts of H2")
     demo.add_argument("--eta", type=float, default=1.0, help="H1 margin, degrees")
@@ -282,13 +327,17 @@ def build_parser() -> argparse.ArgumentParser:
                     "non-finite (flagged in its status).")
     sc.add_argument("db", help="database file (.h5 or .npz)")
     sc.add_argument("--out", required=True, help="results file (.h5, .csv or .parquet)")
-    sc.add_argument("--method", choices=("pcr", "exact", "h1", "h2"), default="exact")
-    sc.add_argument("--h", type=int, default=3, help="attached contacts of H2")
-    sc.add_argument("--convention", choices=("paper", "syngrasp"), default="paper")
+    sc.add_argument("--method", choices=("pcr", "exact", "h1", "h2"), default="exact",
+                    help="pcr, or the PGR by exact search or heuristic h1 / h2 (default: exact)")
+    sc.add_argument("--h", type=int, default=3, help="attached contacts of H2 (default 3)")
+    sc.add_argument("--convention", choices=("paper", "syngrasp"), default="paper",
+                    help="the paper's model or SynGrasp 2.2's (default: paper)")
     sc.add_argument("--chunk", type=int, default=1024,
                     help="grasps per chunk (default 1024; a chunk of a PGR method is one work "
                          "queue of configurations)")
-    sc.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    sc.add_argument("--resume", action="store_true",
+                    help="continue an interrupted run (Ctrl-C stops at a chunk boundary, exit "
+                         "130); without an earlier output, a fresh run")
     sc.add_argument("--overwrite", action="store_true", help="replace an existing output")
     sc.add_argument("--devices", type=int, default=None, help="local devices (default all)")
     sc.add_argument("--dtype", choices=("float64", "float32"), default="float64",
@@ -345,30 +394,46 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--labels", nargs="+", default=None, help="one label per results file")
     pl.set_defaults(func=_plot)
 
-    be = sub.add_parser("bench", help="run the benchmark suite (benchmarks/run.py)",
-                        description="Run benchmarks/run.py of the source tree; arguments "
-                                    "after `bench` go to it (see `jaxgrasp bench --help`).",
-                        add_help=False)
-    be.add_argument("args", nargs=argparse.REMAINDER)
-    be.set_defaults(func=_bench)
+    # listed for the help only: main() hands `bench ...` to the suite before parsing
+    sub.add_parser("bench", help="run the benchmark suite of a checkout (benchmarks/run.py; "
+                                 "`jaxgrasp bench --help` lists its options, --quick a smoke "
+                                 "run)", add_help=False)
     return parser
 
 
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        args = parser.parse_args(["demo"] + list(argv or sys.argv[1:]))
-    if args.command != "bench":
-        # the command owns its process: later runs reuse its compiled programs. The
-        # benchmarks measure compilation, so they compile.
-        import jaxgrasp
+def _cli_message(err) -> str:
+    """The error in the command line's words."""
+    from jaxgrasp import _score
 
-        jaxgrasp.enable_compilation_cache()
+    if isinstance(err, _score.OutputExistsError):
+        return (f"out: {err.path} exists; pass --resume to continue it or --overwrite to "
+                "replace it")
+    if isinstance(err, _score.ResumeError):
+        return f"{err.reason}; pass --overwrite to score it again"
+    return str(err)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:
+        # the suite parses its own options (--help, --quick, ...); benchmarks measure
+        # compilation, so they get no compilation cache
+        try:
+            return _bench(argv[1:])
+        except ValueError as err:
+            print(f"jaxgrasp: error: {err}", file=sys.stderr)
+            return EXIT_USAGE
+    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
+        argv = ["demo"] + argv  # `jaxgrasp [demo options]` is `jaxgrasp demo [options]`
+    args = build_parser().parse_args(argv)
+    # the command owns its process: later runs reuse its compiled programs
+    import jaxgrasp
+
+    jaxgrasp.enable_compilation_cache()
     try:
         return args.func(args)
     except (ValueError, OSError) as err:  # bad options or files: a message, not a traceback
-        print(f"jaxgrasp: error: {err}", file=sys.stderr)
+        print(f"jaxgrasp: error: {_cli_message(err)}", file=sys.stderr)
         return EXIT_USAGE
 
 

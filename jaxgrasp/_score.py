@@ -18,6 +18,7 @@ values as a single-process run of the same options.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import json
@@ -39,7 +40,36 @@ _PART_NAME = re.compile(r"\.part-(\d+)-of-(\d+)\.h5")
 
 
 class ResumeError(ValueError):
-    """An existing results file does not belong to this run."""
+    """An existing results file does not belong to this run (``reason`` says why; the
+    remedy is to overwrite it)."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(f"{reason}; pass overwrite=True to score it again")
+
+
+class OutputExistsError(FileExistsError):
+    """``out`` exists and neither resume nor overwrite was asked for."""
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+        super().__init__(f"out: {path} exists; pass resume=True to continue it or "
+                         "overwrite=True to replace it")
+
+
+class NotResultsError(ValueError):
+    """A file that is not a results file of :func:`score`."""
+
+
+class ScoreInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped :func:`score` at a chunk boundary; ``summary`` says what is
+    committed (every committed chunk is complete: resume to score the rest)."""
+
+    def __init__(self, summary: dict, out):
+        self.summary = summary
+        self.out = pathlib.Path(out)
+        super().__init__(f"interrupted: {summary['scored_rows']} of {summary['grasps']} "
+                         f"grasps committed to {out}")
 
 
 class MergeError(ValueError):
@@ -102,8 +132,18 @@ def read_results(path) -> dict:
     a part file of one process) or of a finished CSV / Parquet file, as a dict of arrays
     (``index``: the database rows)."""
     path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    if path.suffix not in _SUFFIXES:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (expected "
+                              f"{', '.join(_SUFFIXES)})")
+    need = ("index", "value", "status", "states", "n_configurations", "n_solved")
     if path.suffix == ".parquet":
-        table = _pyarrow().parquet.read_table(path).to_pydict()
+        try:
+            table = _pyarrow().parquet.read_table(path).to_pydict()
+        except Exception as err:  # noqa: BLE001 - pyarrow's many error types
+            raise NotResultsError(f"{path}: not a readable Parquet file ({err})") from None
+        _require_columns(path, table, need)
         out = {k: np.asarray(v) for k, v in table.items()}
         out["states"] = list(table["states"])
         return out
@@ -111,7 +151,9 @@ def read_results(path) -> dict:
         import csv
 
         with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            _require_columns(path, reader.fieldnames or [], need)
+            rows = list(reader)
         out = {"index": np.array([int(r["index"]) for r in rows], np.int64),
                "value": np.array([float(r["value"]) for r in rows]),
                "status": np.array([int(r["status"]) for r in rows], np.int32),
@@ -123,7 +165,17 @@ def read_results(path) -> dict:
         return out
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (not an "
+                              "HDF5 file)") from None
+    with f:
+        if f.attrs.get("format") != _FORMAT:
+            missing = [k for k in ("committed",) + RESULT_FIELDS if k not in f]
+            raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` ("
+                                  + (f"no dataset {missing[0]!r}" if missing else
+                                     f"no attribute format = {_FORMAT!r}") + ")")
         committed = f["committed"][()]
         chunk = json.loads(f.attrs["run"])["chunk"]
         part = _part_attr(f)
@@ -145,6 +197,13 @@ def read_results(path) -> dict:
     return out
 
 
+def _require_columns(path, have, need):
+    missing = [k for k in need if k not in have]
+    if missing:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (no column "
+                              f"{missing[0]!r})")
+
+
 def _pyarrow():
     try:
         import pyarrow
@@ -155,11 +214,24 @@ def _pyarrow():
     return pyarrow
 
 
+def _status_name(code) -> str:
+    from jaxgrasp._newton import Status
+
+    return Status(int(code)).name
+
+
+def _states_text(row) -> str:
+    """The states of a grasp's real contacts as digits (a padded contact is 0 in the HDF5
+    results and has no digit here)."""
+    return "".join(str(int(s)) for s in row if s != 0)
+
+
 def _write_parquet(ckpt, out):
     pa = _pyarrow()
     res = read_results(ckpt)
     cols = {"index": res["index"], "value": res["value"], "status": res["status"],
-            "states": ["".join(str(s) for s in row) for row in res["states"]],
+            "status_name": [_status_name(s) for s in res["status"]],
+            "states": [_states_text(row) for row in res["states"]],
             "n_configurations": res["n_configurations"], "n_solved": res["n_solved"]}
     if "object_id" in res:
         cols["object_id"] = list(res["object_id"])
@@ -173,12 +245,13 @@ def _write_csv(ckpt, out):
     res = read_results(ckpt)
     with atomic_path(out) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        cols = ["index", "value", "status", "states", "n_configurations", "n_solved"]
+        cols = ["index", "value", "status", "status_name", "states", "n_configurations",
+                "n_solved"]
         has_id = "object_id" in res
         w.writerow(cols + (["object_id"] if has_id else []))
         for j, i in enumerate(res["index"]):
             row = [int(i), repr(float(res["value"][j])), int(res["status"][j]),
-                   "".join(str(s) for s in res["states"][j]),
+                   _status_name(res["status"][j]), _states_text(res["states"][j]),
                    int(res["n_configurations"][j]), int(res["n_solved"][j])]
             w.writerow(row + ([res["object_id"][j]] if has_id else []))
 
@@ -204,6 +277,39 @@ def _is_table(out) -> bool:
 
 def _checkpoint(out) -> pathlib.Path:
     return out.with_name(out.name + ".ckpt.h5") if _is_table(out) else out
+
+
+def checkpoint_path(out) -> pathlib.Path:
+    """The HDF5 file a run into ``out`` commits its chunks to (``out`` itself, or the
+    checkpoint of a CSV / Parquet output)."""
+    return _checkpoint(pathlib.Path(out))
+
+
+#: the parameters of the measures, what each must satisfy, and the words for it
+_PARAM_RULES = (
+    ("mu", lambda p: p["mu"] > 0, "a friction coefficient > 0"),
+    ("fmin", lambda p: p["fmin"] >= 0, "a minimum normal force >= 0"),
+    ("fmax", lambda p: p["fmax"] > p["fmin"], "a maximum force > fmin"),
+    ("k", lambda p: p["k"] > 0, "a barrier margin > 0"),
+)
+
+
+def check_params(params: dict, where: str | None = None) -> None:
+    """Refuse impossible mu / fmin / fmax / k (scalars, or per-grasp arrays naming the first
+    bad row) before anything is written. ``where``: the prefix of a per-grasp message."""
+    p = {k: np.asarray(v, np.float64) for k, v in params.items()}
+    for name, rule, what in _PARAM_RULES:
+        ok = rule(p) & np.isfinite(p[name])
+        if np.all(ok):
+            continue
+        if p[name].ndim == 0:
+            extra = f" (fmin = {float(p['fmin']):g})" if name == "fmax" else ""
+            raise ValueError(f"{name}: expected {what}, got {float(p[name]):g}{extra}")
+        i = int(np.flatnonzero(~ok)[0])
+        raise ValueError(f"{where} {name!r}, row {i}: expected {what}, got "
+                         f"{float(p[name][i]):g}"
+                         + (f" (fmin = {float(p['fmin'][i]):g})" if name == "fmax" else "")
+                         + f" ({int(np.sum(~ok))} rows bad)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,6 +354,12 @@ def _job(db_path, method, h, convention, chunk, params, lam) -> _Job:
     if method == "h2" and not 1 <= h <= data.nc:
         raise ValueError(f"h: expected an integer in [1, nc={data.nc}], got {h}")
     defaults = {**dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3), **(params or {})}
+    check_params(defaults)
+    stored = data.params()
+    if stored:
+        # per-grasp values of the database, where it has them: row by row
+        per = {k: np.broadcast_to(stored.get(k, defaults[k]), (data.n,)) for k in defaults}
+        check_params(per, where=f"{db_path}: dataset")
     return _Job(str(db_path), data, method, h, convention, int(chunk), defaults, bool(lam))
 
 
@@ -259,8 +371,7 @@ def _open(path, job, resume, rows, part=None):
         with h5py.File(path, "r") as f:
             if f.attrs.get("run") != job.key or _part_attr(f) != part:
                 raise ResumeError(f"out: {path} was written by another run (other database, "
-                                  "options or number of processes); pass --overwrite "
-                                  "(overwrite=True) to replace it")
+                                  "options or number of processes)")
     else:
         object_id = job.data.object_id
         _create(path, job.key, rows.stop - rows.start, job.nc,
@@ -277,6 +388,7 @@ class _Scored:
     complete: bool
     status: np.ndarray  # (rows of the file,) -1 where not scored yet
     seconds: np.ndarray  # (chunks,) of this call, in order
+    interrupted: bool = False  # stopped by Ctrl-C at a chunk boundary
 
 
 def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _Scored:
@@ -320,15 +432,16 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             p = {k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]),
                                                 (chunk,))[:, None], jnp.float64)
                  for k in ("mu", "fmin", "fmax", "k")}
-            return c, lo, hi, score_chunk(g, p, jnp.asarray(data.mask[rows]))
+            mask = data.mask[rows]
+            return c, lo, hi, mask, score_chunk(g, p, jnp.asarray(mask))
 
         def commit(item, t0):
-            c, lo, hi, r = item
+            c, lo, hi, mask, r = item
             r = jax.device_get(r)
             m = hi - lo
             f["value"][lo:hi] = r.value[:m]
             f["status"][lo:hi] = r.status[:m]
-            f["states"][lo:hi] = r.states[:m]
+            f["states"][lo:hi] = np.where(mask[:m], r.states[:m], 0)  # 0: padding
             f["n_configurations"][lo:hi] = r.n_configurations[:m]
             f["n_solved"][lo:hi] = r.n_solved[:m]
             if job.lam:
@@ -342,31 +455,66 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
         if stop_after is not None:
             todo = todo[:stop_after]
         # the next chunk is read and started before the previous one is written, so that the
-        # host's work overlaps the devices'; chunks are still committed one by one, in order
-        pending = None
-        t0 = time.perf_counter()
-        for c in todo:
-            item = dispatch(c)
+        # host's work overlaps the devices'; chunks are still committed one by one, in order.
+        # Ctrl-C (SIGINT) stops after the chunk being committed: the chunk started meanwhile
+        # is dropped, the file stays whole, and a second Ctrl-C interrupts at once.
+        with _interrupt_at_chunk_boundary() as stop:
+            pending = None
+            t0 = time.perf_counter()
+            for c in todo:
+                item = dispatch(c)
+                if pending is not None:
+                    m = commit(pending, t0)
+                    t0 = time.perf_counter()
+                    scored += 1
+                    rows_now += m
+                    if bar is not None:
+                        bar.update(m)
+                pending = item
+                if stop.requested:
+                    pending = None
+                    break
             if pending is not None:
                 m = commit(pending, t0)
-                t0 = time.perf_counter()
                 scored += 1
                 rows_now += m
                 if bar is not None:
                     bar.update(m)
-            pending = item
-        if pending is not None:
-            m = commit(pending, t0)
-            scored += 1
-            rows_now += m
-            if bar is not None:
-                bar.update(m)
         complete = bool(np.all(f["committed"][()]))
         status = f["status"][()]
         secs = f["seconds"][()][todo[:scored]]
     if bar is not None:
         bar.close()
-    return _Scored(scored, rows_now, complete, status, secs)
+    return _Scored(scored, rows_now, complete, status, secs, stop.requested)
+
+
+class _Stop:
+    requested = False
+
+
+@contextlib.contextmanager
+def _interrupt_at_chunk_boundary():
+    """While the block runs, the first SIGINT only sets ``requested`` (the loop stops at the
+    next chunk boundary); the second one raises KeyboardInterrupt as usual. Outside the main
+    thread (no signal handlers there) Ctrl-C behaves as usual."""
+    import signal
+    import threading
+
+    stop = _Stop()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def on_sigint(signum, frame):
+        stop.requested = True
+        signal.signal(signal.SIGINT, previous)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield stop
+    finally:
+        if signal.getsignal(signal.SIGINT) is on_sigint:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _status_counts(status) -> dict:
@@ -380,18 +528,18 @@ def _summary(job, done: _Scored, seconds) -> dict:
     chunk = job.chunk
     return {"grasps": int(done.status.shape[0]), "scored_rows": int(np.sum(done.status >= 0)),
             "chunks_scored": done.chunks, "complete": done.complete, "seconds": seconds,
-            "grasps_per_s": done.rows / seconds if done.chunks else float("nan"),
+            # None where undefined: the summary is strict JSON
+            "grasps_per_s": done.rows / seconds if done.chunks else None,
             # after the first chunk of this run (which compiles the program)
             "steady_grasps_per_s": (float((done.rows - min(chunk, done.rows))
                                           / done.seconds[1:].sum())
                                     if done.chunks > 1 and done.seconds[1:].sum() > 0
-                                    else float("nan")),
+                                    else None),
             "status": _status_counts(done.status)}
 
 
 def _exists_error(path) -> FileExistsError:
-    return FileExistsError(f"out: {path} exists; pass resume=True (--resume) to continue it "
-                           "or overwrite=True (--overwrite) to replace it")
+    return OutputExistsError(path)
 
 
 def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathlib.Path:
@@ -434,7 +582,7 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
         raise _exists_error(out)
     if table and out.exists() and resume:
         return {"grasps": job.n, "chunks_scored": 0, "seconds": 0.0,
-                "grasps_per_s": float("nan"), "already_complete": True}
+                "grasps_per_s": None, "already_complete": True}
     _open(ckpt, job, resume, slice(0, job.n))
     t_start = time.perf_counter()
     done = _score_chunks(ckpt, job, start=0, devices=devices, progress=progress,
@@ -444,7 +592,10 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
     if table and done.complete:
         (_write_csv if out.suffix == ".csv" else _write_parquet)(ckpt, out)
         ckpt.unlink()
-    return _summary(job, done, seconds)
+    summary = _summary(job, done, seconds)
+    if done.interrupted and not done.complete:
+        raise ScoreInterrupted(summary, out)
+    return summary
 
 
 def _finished(out, job) -> bool:
@@ -493,10 +644,10 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
         if resume and not overwrite:
             if _finished(out, job):
                 return {"grasps": rows.stop - rows.start, "chunks_scored": 0, "seconds": 0.0,
-                        "grasps_per_s": float("nan"), "already_complete": True}
+                        "grasps_per_s": None, "already_complete": True}
             raise ResumeError(f"out: {out} exists but is not the finished output of this run "
                               "(other database, options, or an unfinished single-process "
-                              "run); pass --overwrite to score it again")
+                              "run)")
     if path.exists() and not (resume or overwrite):
         raise _exists_error(path)
     part = dict(index=int(process_index), count=int(process_count), start=rows.start,
@@ -507,9 +658,11 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
                          stop_after=stop_after,
                          desc=f"{method} {pathlib.Path(db_path).name} "
                               f"[{process_index}/{process_count}]")
-    summary = _summary(job, done, time.perf_counter() - t_start)
-    return {**summary, "part": str(path), "process_index": int(process_index),
-            "process_count": int(process_count)}
+    summary = {**_summary(job, done, time.perf_counter() - t_start), "part": str(path),
+               "process_index": int(process_index), "process_count": int(process_count)}
+    if done.interrupted and not done.complete:
+        raise ScoreInterrupted(summary, out)
+    return summary
 
 
 def score_distributed(db_path, out, **options) -> dict:

@@ -61,8 +61,9 @@ def _batch_reasons(leaves: dict, batch: tuple) -> np.ndarray:
     return reasons
 
 
-def validate(grasp) -> np.ndarray:
-    """Per grasp (the grasp's batch shape), the first value problem found, "" if none.
+def validate(grasp) -> str | np.ndarray:
+    """The first value problem found, "" if none: a ``str`` for an unbatched grasp, an
+    object array of ``str`` (the grasp's batch shape) for a batch.
 
     Checks: finite values; unit normals (|n| = 1 within ``NORMAL_TOL``); contact stiffness
     >= 0; Kq and Kz symmetric and positive definite. Shapes are checked by
@@ -72,9 +73,13 @@ def validate(grasp) -> np.ndarray:
       >>> import jaxgrasp
       >>> from jaxgrasp import hands
       >>> g = hands.paradigmatic().grasp(hands.reference_contacts(3))
-      >>> jaxgrasp.validate(g.replace(normals=2 * g.normals)).item()[:24]
+      >>> jaxgrasp.validate(g)
+      ''
+      >>> jaxgrasp.validate(g.replace(normals=2 * g.normals))[:24]
       'normals: expected unit v'
     """
     leaves = {k: getattr(grasp, k) for k in ("points", "normals", "center", "J", "S",
                                              "contact_stiffness", "Kq", "Kz", "w")}
-    return _batch_reasons(leaves, tuple(grasp.batch_shape))
+    batch = tuple(grasp.batch_shape)
+    reasons = _batch_reasons(leaves, batch)
+    return str(reasons.item()) if not batch else reasons

@@ -242,12 +242,22 @@ def read(path) -> GraspDB:
     return GraspDB(arrays=arrays, attrs=attrs)
 
 
+_DB_SUFFIXES = (".h5", ".hdf5", ".npz")
+
+
+def _check_suffix(path: pathlib.Path) -> None:
+    if path.suffix not in _DB_SUFFIXES:
+        raise ValueError(f"out: expected a database path ending in .h5, .hdf5 or .npz, got "
+                         f"{path}")
+
+
 def write(path, arrays: dict, **attrs) -> pathlib.Path:
     """Write a database atomically (a temporary file in the same folder, then a rename).
 
     ``arrays``: the datasets of the layout (numpy-convertible); ``attrs``: file attributes.
     """
     path = pathlib.Path(path)
+    _check_suffix(path)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     if "mask" not in arrays and "points" in arrays:
         arrays["mask"] = np.ones(arrays["points"].shape[:2], bool)
@@ -307,6 +317,7 @@ def example_db(path, n: int = 1000, *, nc_range=(3, 6), synergies: int = 3, seed
     [0.2, 0.8]), SynGrasp's default object (normals towards the centroid)."""
     from jaxgrasp import hands
 
+    _check_suffix(pathlib.Path(path))  # before the kinematics
     if n < 1 or not 1 <= nc_range[0] <= nc_range[1] <= 20:
         raise ValueError(f"n, nc_range: expected n >= 1 and 1 <= lo <= hi <= 20, got {n}, "
                          f"{nc_range}")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import importlib.util
+import json
 import os
 import signal
 import subprocess
@@ -91,6 +93,49 @@ def test_score_values_interruption_and_resume(example, tmp_path):
         _score.score(example, part, method="h2", chunk=8, progress=False, resume=True)
     with pytest.raises(FileExistsError, match="--resume"):
         _score.score(example, part, method="exact", chunk=8, progress=False)
+
+
+def _wait_for_chunks(proc, out, n, timeout=600):
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            with h5py.File(out, "r", locking=False) as f:
+                if int(f["committed"][()].sum()) >= n:
+                    return True
+        except (OSError, KeyError):
+            pass
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.timeout(900)
+def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
+    dbf = tmp_path / "db.h5"
+    r = _cli("example-db", dbf, "--n", 1200, "--nc-min", 3, "--nc-max", 4, "--seed", 3)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "pcr.h5"
+    cmd = [sys.executable, "-m", "jaxgrasp", "score", str(dbf), "--out", str(out), "--method",
+           "pcr", "--chunk", "8", "--quiet"]
+    env = dict(os.environ, JAXGRASP_CPU_DEVICES="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    assert _wait_for_chunks(proc, out, 3), "the run finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err, err
+    stopped = _score.read_results(out)
+    assert 3 * 8 <= len(stopped["index"]) < 1200 and len(stopped["index"]) % 8 == 0
+    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, env=env,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    resumed = _score.read_results(out)
+    np.testing.assert_array_equal(resumed["index"], np.arange(1200))
+    np.testing.assert_array_equal(resumed["value"][stopped["index"]], stopped["value"])
+    d = db.read(dbf)
+    rows = np.arange(0, 1200, 7)
+    direct = jaxgrasp.pcr(d.grasps(rows), contact_mask=d.mask[rows])
+    np.testing.assert_allclose(resumed["value"][rows], direct.value, rtol=1e-12)
 
 
 @pytest.mark.timeout(900)
@@ -200,3 +245,69 @@ def test_known_hand_database_of_joint_angles_and_contacts(tmp_path):
         np.testing.assert_allclose(g.normals[i, :k], ref.normals, atol=1e-12)
     with pytest.raises(db.LayoutError, match="attribute 'hand'"):
         db.write(tmp_path / "bad.h5", dict(q=q, contacts=contacts, mask=mask), hand="other")
+
+
+def _run_main(*args):
+    """``jaxgrasp ARGS`` in this process (for the errors raised before any computation)."""
+    import contextlib
+    import io
+
+    from jaxgrasp._cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main([str(a) for a in args])
+    return rc, err.getvalue()
+
+
+def test_cli_refuses_bad_input_before_writing_anything(example, tmp_path):
+    out = tmp_path / "r.h5"
+    for bad, words in ((("--mu", -1), "--mu: expected a friction coefficient > 0"),
+                       (("--fmin", 5, "--fmax", 2), "--fmax: expected a maximum force > fmin"),
+                       (("--k", 0), "--k: expected a barrier margin > 0"),
+                       (("--chunk", 0), "--chunk: expected a positive number"),
+                       (("--out", tmp_path / "r.txt"), "expected a .h5, .csv or .parquet")):
+        args = ("score", example, "--out", out, *bad)
+        rc, err = _run_main(*args)
+        assert rc == 2 and err.count("\n") == 1 and words in err, err
+        assert list(tmp_path.iterdir()) == [], bad  # nothing written
+    rc, err = _run_main("score", tmp_path / "none.h5", "--out", out)
+    assert rc == 2 and err.strip() == f"jaxgrasp: error: no such file: {tmp_path / 'none.h5'}"
+    rc, err = _run_main("example-db", tmp_path / "db.txt")
+    assert rc == 2 and "expected a database path ending in .h5" in err
+    rc, err = _run_main("plot", example, "--out", tmp_path / "f.png")
+    assert rc == 2 and err.count("\n") == 1 and "not a results file" in err, err
+    rc, err = _run_main("plot", tmp_path / "none.h5", "--out", tmp_path / "f.png")
+    assert rc == 2 and "no such file" in err
+    assert list(tmp_path.iterdir()) == []
+    # no command: the demo's options go to the demo (refused here before any computation)
+    rc, err = _run_main("--nc", 7)
+    assert rc == 2 and "nc" in err and "invalid choice" not in err, err
+
+
+@pytest.mark.timeout(600)
+def test_cli_words_status_names_and_real_states(example, tmp_path):
+    out = tmp_path / "r.h5"
+    r = _cli("score", example, "--out", out, "--method", "h2", "--resume", "--quiet")
+    assert r.returncode == 0 and "starting a fresh run" in r.stderr, r.stderr
+    summary = json.loads(r.stderr.strip().splitlines()[-1], parse_constant=_refuse)
+    assert summary["steady_grasps_per_s"] is None  # one chunk: no steady rate, strict JSON
+    rc, err = _run_main("score", example, "--out", out, "--method", "h2")
+    assert rc == 2 and "pass --resume to continue it or --overwrite" in err, err
+    rc, err = _run_main("score", example, "--out", out, "--method", "pcr", "--resume")
+    assert rc == 2 and "pass --overwrite" in err and "=True" not in err, err
+    csv_out = tmp_path / "r.csv"
+    r = _cli("score", example, "--out", csv_out, "--method", "h2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    with open(csv_out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    d = db.read(example)
+    for i, row in enumerate(rows):
+        assert row["status_name"] == jaxgrasp.Status(int(row["status"])).name
+        assert len(row["states"]) == int(d.mask[i].sum())  # no padding digits
+    h5 = _score.read_results(out)
+    np.testing.assert_array_equal(h5["states"] != 0, d.mask)  # 0: padding in the HDF5 file
+
+
+def _refuse(token):
+    raise AssertionError(f"not strict JSON: {token}")

@@ -52,6 +52,16 @@ def test_bad_parameters(parts, params, match):
         jaxgrasp.pcr(g, jaxgrasp.QualityParams(**params))
 
 
+def test_validate_gives_a_string_for_one_grasp_and_an_array_for_a_batch(parts):
+    g = jaxgrasp.make_grasp(parts["points"], parts["normals"], parts["J"], parts["S"])
+    assert jaxgrasp.validate(g) == "" and isinstance(jaxgrasp.validate(g), str)
+    bad = jaxgrasp.validate(g.replace(normals=2 * g.normals))
+    assert isinstance(bad, str) and bad.startswith("normals: expected unit vectors")
+    two = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), g)
+    reasons = jaxgrasp.validate(two)
+    assert reasons.shape == (2,) and reasons.tolist() == ["", ""]
+
+
 def test_a_bad_grasp_in_a_batch_is_flagged_and_poisons_nothing(parts):
     n = 6
     P = np.repeat(parts["points"][None], n, 0)
