@@ -30,17 +30,21 @@ def results_figure(results, out, labels=None):
     from jaxgrasp._score import read_results
 
     paths = [pathlib.Path(r) for r in results]
-    labels = list(labels) if labels else [p.stem for p in paths]
-    if len(labels) != len(paths):
+    if labels and len(labels) != len(paths):
         raise ValueError(f"labels: expected {len(paths)} labels, got {len(labels)}")
     data = [read_results(p) for p in paths]
+    runs = [_run_name(d) for d in data]
+    labels = list(labels) if labels else [p.name for p in paths]
     has_ids = "object_id" in data[0]
     ncols = 1 + (len(data) >= 2) + has_ids
     fig, axes = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.4), squeeze=False)
     axes = axes[0]
     bins = np.logspace(-13, 3, 49)
-    for d, lab in zip(data, labels):
-        axes[0].hist(_floor(d["value"]), bins=bins, histtype="step", lw=1.5,
+    # thinner and dashed for each later file: equal histograms stay visible, one on another
+    styles = ["-", "--", ":", "-."]
+    for j, (d, lab) in enumerate(zip(data, labels)):
+        axes[0].hist(_floor(d["value"]), bins=bins, histtype="step",
+                     lw=max(2.2 - 0.6 * j, 0.8), ls=styles[j % len(styles)],
                      label=f"{lab} (n={len(d['value'])})")
     axes[0].set_xscale("log")
     axes[0].set_xlabel("robustness 1/V (values < 1e-13 at 1e-13)")
@@ -69,9 +73,24 @@ def results_figure(results, out, labels=None):
             ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
         ax.set_yscale("log")
         ax.set_ylabel("median per object")
-        ax.legend(fontsize=7)
+        # above the axes: a legend inside would cover bars
+        ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0),
+                  ncol=len(data), frameon=False)
+    fig.suptitle("; ".join(f"{lab}: {r or 'method not recorded (CSV / Parquet file)'}"
+                           for lab, r in zip(labels, runs)), fontsize=9, y=0.99)
     fig.tight_layout()
     return _save(fig, out)
+
+
+def _run_name(d) -> str | None:
+    """The measure and convention of a results file's run (HDF5 files record them)."""
+    run = d.get("run")
+    if not run:
+        return None
+    method = run["method"] if run["method"] == "pcr" else f"PGR {run['method']}"
+    if run["method"] == "h2":
+        method += f" h={run['h']}"
+    return f"{method.upper() if method == 'pcr' else method}, {run['convention']} convention"
 
 
 def demo_figure(rows, out, convention=None):
