@@ -106,10 +106,21 @@ def _groups(grasps) -> list[Grasp]:
     return [jax.tree_util.tree_map(lambda *x: jnp.stack(x), *gs) for gs in by_nc.values()]
 
 
-def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int):
-    """Maximise ``objective_of(design) -> (objective, per_grasp)`` from ``design0``."""
+def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int,
+              progress: bool = True, callback: Callable | None = None, desc: str = "design"):
+    """Maximise ``objective_of(design) -> (objective, per_grasp)`` from ``design0``.
+
+    ``progress``: a tqdm bar on stderr (objective and best so far); ``callback(step,
+    value)`` after each evaluation (step 0 is the initial design)."""
     if int(steps) != steps or steps < 0:
         raise ValueError(f"steps: expected a non-negative integer, got {steps!r}")
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback: expected a callable (step, value), got {callback!r}")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(steps) + 1, desc=desc, unit="step", dynamic_ncols=True)
     t0 = time.perf_counter()
     value_and_grad = jax.jit(jax.value_and_grad(lambda d: objective_of(d)[0]))
     per_grasp = jax.jit(lambda d: objective_of(d)[1])
@@ -122,17 +133,27 @@ def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int):
 
     design, history = design0, []
     best, best_design = -np.inf, design0
-    for _ in range(int(steps) + 1):
-        value, grad = value_and_grad(design)
-        value = float(value)
-        history.append(value)
-        if value > best:
-            best, best_design = value, design
-        if len(history) > steps:
-            break
-        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grad)):
-            raise FloatingPointError(f"design: non-finite gradient at step {len(history) - 1}")
-        design, state = update(design, state, grad)
+    try:
+        for _ in range(int(steps) + 1):
+            value, grad = value_and_grad(design)
+            value = float(value)
+            history.append(value)
+            if value > best:
+                best, best_design = value, design
+            if bar is not None:
+                bar.set_postfix(objective=f"{value:.6g}", best=f"{best:.6g}", refresh=False)
+                bar.update(1)
+            if callback is not None:
+                callback(len(history) - 1, value)
+            if len(history) > steps:
+                break
+            if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grad)):
+                raise FloatingPointError(
+                    f"design: non-finite gradient at step {len(history) - 1}")
+            design, state = update(design, state, grad)
+    finally:
+        if bar is not None:
+            bar.close()
     return dict(design=design, best_design=best_design, history=np.array(history), best=best,
                 per_grasp=per_grasp, seconds=time.perf_counter() - t0)
 
@@ -153,6 +174,8 @@ def optimize_synergies(
     temperature: float = 1.0,
     h: int = 3,
     smooth_method: str = "exact",
+    progress: bool = True,
+    callback: Callable | None = None,
 ) -> DesignResult:
     """Optimise the synergy matrix S of ``hand`` for a set of grasps by gradient ascent.
 
@@ -173,6 +196,9 @@ def optimize_synergies(
       params, convention: as for :func:`jaxgrasp.pcr`.
       aggregate: "mean", "log_mean" (mean of log quality: grasps whose qualities differ by
         orders of magnitude weigh alike), "min", or a callable on the (n_grasps,) values.
+      progress: a progress bar on stderr (steps, objective, best so far); False: none.
+      callback: called as ``callback(step, value)`` after each evaluation of the objective
+        (step 0: the initial design), e.g. to log or plot the run.
 
     Returns:
       A :class:`DesignResult` with ``params["S"]`` (nq, n_synergies), orthonormal columns.
@@ -181,7 +207,7 @@ def optimize_synergies(
       >>> from jaxgrasp import hands, design
       >>> hand = hands.paradigmatic()
       >>> g = hand.grasp(hands.reference_contacts(3))
-      >>> r = design.optimize_synergies(hand, [g], 2, steps=3)
+      >>> r = design.optimize_synergies(hand, [g], 2, steps=3, progress=False)
       >>> r.params["S"].shape, len(r.history)
       ((21, 2), 4)
     """
@@ -214,7 +240,8 @@ def optimize_synergies(
         return _aggregate(vals, aggregate), vals
 
     out = _optimise({"A": S0}, lambda d: evaluate(orthonormal_columns(d["A"], row_mask)),
-                    optimizer or optax.adam(1e-2), steps)
+                    optimizer or optax.adam(1e-2), steps, progress, callback,
+                    desc=f"synergies ({objective})")
     S_final = orthonormal_columns(out["design"]["A"], row_mask)
     S_best = orthonormal_columns(out["best_design"]["A"], row_mask)
     initial, per0 = evaluate(jnp.where(jnp.asarray(row_mask)[:, None], S0, 0.0))
@@ -245,6 +272,8 @@ def optimize_contacts(
     h: int = 3,
     smooth_method: str = "exact",
     grasp_kwargs: dict | None = None,
+    progress: bool = True,
+    callback: Callable | None = None,
 ) -> DesignResult:
     """Optimise where the contacts sit on their links (t) and their stiffness, hand fixed.
 
@@ -258,8 +287,8 @@ def optimize_contacts(
       hand: a ``hands.Hand``. contacts: ``[(finger, link, t), ...]``.
       q: posture (default ``hand.q0``). synergies: columns of the hand's synergy matrix.
       vary: what moves, a subset of ("t", "stiffness").
-      objective, optimizer, steps, params, convention, temperature, h, smooth_method: as for
-        :func:`optimize_synergies`.
+      objective, optimizer, steps, params, convention, temperature, h, smooth_method,
+        progress, callback: as for :func:`optimize_synergies`.
       stiffness: initial contact stiffness, a scalar or (nc, 3).
       grasp_kwargs: more arguments of ``hand.grasp`` (``w``, ``Kq``, ...).
 
@@ -306,7 +335,7 @@ def optimize_contacts(
         frac = np.log(1.0 / lo_k) / (np.log(hi_k) - np.log(lo_k))
         design0["s"] = jnp.full((nc, 3), float(logit(jnp.asarray(frac))))
     out = _optimise(design0, lambda d: evaluate_tk(*decode(d)), optimizer or optax.adam(5e-2),
-                    steps)
+                    steps, progress, callback, desc=f"contacts ({objective})")
     t1, k1 = decode(out["design"])
     tb, kb = decode(out["best_design"])
     initial, per0 = evaluate_tk(jnp.asarray(t0), k0)

@@ -11,10 +11,15 @@ import jaxgrasp
 from jaxgrasp import design, hands
 
 
-def test_synergy_design_improves_pcr_by_a_clear_margin(hand):
+def test_synergy_design_improves_pcr_by_a_clear_margin(hand, capsys):
     grasps = [hand.grasp(hands.reference_contacts(4))]
+    seen = []
     r = design.optimize_synergies(hand, grasps, 2, objective="pcr", aggregate="log_mean",
-                                  optimizer=optax.adam(1e-2), steps=6)
+                                  optimizer=optax.adam(1e-2), steps=6,
+                                  callback=lambda step, value: seen.append((step, value)))
+    # progress: a bar on stderr by default, and the callback after every evaluation
+    assert "synergies (pcr)" in capsys.readouterr().err
+    assert seen == list(enumerate(r.history))
     S = np.asarray(r.params["S"])
     np.testing.assert_allclose(S.T @ S, np.eye(2), atol=1e-12)  # orthonormal columns
     assert np.all(S[0] == 0.0)  # the wrist is not driven by synergies
@@ -50,10 +55,11 @@ def test_synergy_design_notebook_runs(run_small_notebook):
 
 
 @pytest.mark.parametrize("objective", ["pgr_h2", "pgr_smooth"])
-def test_pgr_objectives_report_the_quality_of_their_matrices(hand, objective):
+def test_pgr_objectives_report_the_quality_of_their_matrices(hand, objective, capsys):
     g = hand.grasp(hands.reference_contacts(3))
     r = design.optimize_synergies(hand, [g], 2, objective=objective, steps=2, temperature=0.5,
-                                  convention="syngrasp")
+                                  convention="syngrasp", progress=False)
+    assert capsys.readouterr().err == ""  # no bar
     assert np.all(np.isfinite(r.history)) and r.best >= max(r.history[0], r.initial) - 1e-12
 
     def direct(S):
