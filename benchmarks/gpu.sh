@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU rows of the benchmark suite, on a Linux machine with an NVIDIA GPU and this
 # repository checked out: batched PCR at nc = 15 (pcr_throughput), the exact PGR at
-# nc = 12 and 15 and H2 at nc = 15 (pgr_scaling, which also times H1 and H2 at both).
+# nc = 12 and 15 and H2 at nc = 15 (pgr_scaling, which also times H1 and H2 at both), and
+# `jaxgrasp score` of the example databases (db_scoring, small databases).
 #
 #   bash benchmarks/gpu.sh            # about 8 minutes at most, every step under a timeout
 #
@@ -87,5 +88,7 @@ echo "== expected (CPU, README): syngrasp exact nc = 12 58.430776 [3,1,1,3,2,2,2
 echo "   nc = 15 57.445143 [3,1,3,1,3,3,3,2,2,3,2,3,3,3,3], both CONVERGED"
 step 120 python benchmarks/run.py --only pcr_throughput --out "$OUT/pcr_throughput"
 step 150 python benchmarks/run.py --only pgr_scaling --nc 12 --out "$OUT/pgr_nc12"
+# jaxgrasp score on the two example databases (small ones: the rows take a compile each)
+step 100 python benchmarks/db_scoring.py --quick --out "$OUT/db_scoring"
 step 100000 python benchmarks/run.py --only pgr_scaling --nc 15 --repeats 1 --out "$OUT/pgr_nc15"
 echo "== done in $(( SECONDS - start )) s; tables in $OUT/*/"

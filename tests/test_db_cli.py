@@ -6,6 +6,7 @@ import csv
 import importlib.util
 import json
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -311,3 +312,20 @@ def test_cli_words_status_names_and_real_states(example, tmp_path):
 
 def _refuse(token):
     raise AssertionError(f"not strict JSON: {token}")
+
+
+def test_bench_passes_its_options_to_the_suite(tmp_path, monkeypatch):
+    rc, _ = _run_main("bench", "--help")
+    assert rc == 0
+    import importlib
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        suite = importlib.import_module("run")
+    finally:
+        sys.path.pop(0)
+    monkeypatch.chdir(tmp_path)
+    first, second = suite.new_results_folder(), suite.new_results_folder()
+    # a new folder each time, in the working directory: committed results are never replaced
+    assert first != second and first.parent == second.parent == tmp_path
+    assert first.name.startswith("bench-") and first.is_dir()
