@@ -41,7 +41,8 @@ try:
     import mujoco
 except ImportError as err:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "jaxgrasp.mujoco needs MuJoCo and the hand-model wheels: pip install jaxgrasp[mujoco]"
+        "jaxgrasp.mujoco needs MuJoCo and the hand-model wheels: in a checkout of jaxgrasp, "
+        "pip install \".[mujoco]\""
     ) from err
 
 __all__ = [
@@ -105,8 +106,8 @@ def _builtin_path(name: str) -> pathlib.Path:
         rel = f"assets/grippers/{_ROBOSUITE_FILES[name]}"
     if root is None or not (root / rel).exists():
         raise FileNotFoundError(
-            f"hand {name!r}: {rel} not found; it ships in the {pkg} wheel: "
-            "pip install jaxgrasp[mujoco]"
+            f"hand {name!r}: {rel} not found; it ships in the {pkg} wheel: in a checkout of "
+            "jaxgrasp, pip install \".[mujoco]\""
         )
     return root / rel
 
