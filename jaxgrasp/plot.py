@@ -174,19 +174,25 @@ def sweep_figure(rows, out, x="nz", title=None):
     plt = _pyplot()
     ncs = sorted({r["nc"] for r in rows})
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, axes = plt.subplots(1, len(ncs), figsize=(3.3 * len(ncs) + 0.6, 3.2), squeeze=False,
-                             sharey=True)
+    fig, axes = plt.subplots(1, len(ncs), figsize=(3.3 * len(ncs) + 2.0, 3.2), squeeze=False,
+                             sharey=True, layout="constrained")
     labels = {"pcr": "PCR", "exact": "PGR exact", "h1": "PGR H1", "h2": "PGR H2 (h=3)",
               "h2-4": "PGR H2 (h=4)"}
+    # each later line thinner, dashed and with smaller markers, so that a line equal to an
+    # earlier one (PCR = PGR at nc = 3, H2 with h = 3 and 4 at many nz) stays visible on it
+    styles = ["-", "--", "-.", ":", (0, (5, 1, 1, 1))]
     for ax, nc in zip(axes[0], ncs):
+        j = 0
         for m in methods:
             sel = [r for r in rows if r["nc"] == nc and r["method"] == m]
             for o in sorted({r[other] for r in sel}):
                 pts = sorted((r[x], r["value"]) for r in sel if r[other] == o)
                 lab = labels.get(m, m) + (f", {other}={o:g}" if len({r[other] for r in sel}) > 1
                                           else "")
-                ax.plot([p[0] for p in pts], _floor([p[1] for p in pts]), "o-", ms=3, lw=1.2,
-                        label=lab)
+                ax.plot([p[0] for p in pts], _floor([p[1] for p in pts]),
+                        ls=styles[j % len(styles)], marker="o", ms=max(5 - j, 2),
+                        lw=max(2.4 - 0.4 * j, 0.8), label=lab)
+                j += 1
         ax.set_yscale("log")
         ax.set_title(f"nc = {nc}", fontsize=9)
         ax.set_xlabel("activated synergies" if x == "nz" else "friction coefficient mu")
@@ -196,10 +202,11 @@ def sweep_figure(rows, out, x="nz", title=None):
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("robustness 1/V (< 1e-13 at 1e-13)")
-    axes[0][-1].legend(fontsize=6)
+    # one legend for all panels, beside them: inside a panel it covers lines
+    handles, names = axes[0][-1].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside right center", fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     return _save(fig, out)
 
 
