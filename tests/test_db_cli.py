@@ -109,6 +109,19 @@ def _wait_for_chunks(proc, out, n, timeout=600):
     return False
 
 
+def _check_resumed(out, dbf, before, every):
+    """The resumed PCR results of database ``dbf``: every row, the rows scored ``before`` the
+    stop unchanged, and every ``every``-th row equal to the direct computation."""
+    d = db.read(dbf)
+    resumed = _score.read_results(out)
+    np.testing.assert_array_equal(resumed["index"], np.arange(d.n))
+    np.testing.assert_array_equal(resumed["value"][before["index"]], before["value"])
+    rows = np.arange(0, d.n, every)
+    direct = jaxgrasp.pcr(d.grasps(rows), contact_mask=d.mask[rows])
+    np.testing.assert_allclose(resumed["value"][rows], direct.value, rtol=1e-12)
+    return resumed
+
+
 @pytest.mark.timeout(900)
 def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
     dbf = tmp_path / "db.h5"
@@ -130,13 +143,7 @@ def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
     r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, env=env,
                        timeout=600)
     assert r.returncode == 0, r.stderr
-    resumed = _score.read_results(out)
-    np.testing.assert_array_equal(resumed["index"], np.arange(1200))
-    np.testing.assert_array_equal(resumed["value"][stopped["index"]], stopped["value"])
-    d = db.read(dbf)
-    rows = np.arange(0, 1200, 7)
-    direct = jaxgrasp.pcr(d.grasps(rows), contact_mask=d.mask[rows])
-    np.testing.assert_allclose(resumed["value"][rows], direct.value, rtol=1e-12)
+    _check_resumed(out, dbf, stopped, every=7)
 
 
 @pytest.mark.timeout(900)
@@ -168,14 +175,7 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
     assert 3 * 8 <= n_killed < 3000 and np.all(np.isfinite(killed["value"]))
     r = _cli("score", big, "--out", out, "--method", "pcr", "--chunk", 8, "--resume", "--quiet")
     assert r.returncode == 0, r.stderr
-    resumed = _score.read_results(out)
-    np.testing.assert_array_equal(resumed["index"], np.arange(3000))
-    np.testing.assert_array_equal(resumed["value"][killed["index"]], killed["value"])
-    # an uninterrupted run of the rows the killed one had: the same values
-    d = db.read(big)
-    rows = np.arange(0, 3000, 97)
-    direct = jaxgrasp.pcr(d.grasps(rows), contact_mask=d.mask[rows])
-    np.testing.assert_allclose(resumed["value"][rows], direct.value, rtol=1e-12)
+    resumed = _check_resumed(out, big, killed, every=97)
     # CSV output, then the plot
     csv = tmp_path / "pcr.csv"
     r = _cli("score", big, "--out", csv, "--method", "pcr", "--chunk", 512, "--quiet")
