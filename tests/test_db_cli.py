@@ -92,7 +92,7 @@ def test_score_values_interruption_and_resume(example, tmp_path):
     np.testing.assert_array_equal(got["states"], ref["states"])
     with pytest.raises(_score.ResumeError, match="another run"):
         _score.score(example, part, method="h2", chunk=8, progress=False, resume=True)
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(_score.OutputExistsError, match="resume=True"):
         _score.score(example, part, method="exact", chunk=8, progress=False)
 
 
