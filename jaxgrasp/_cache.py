@@ -29,6 +29,7 @@ anything. The folders are created private to the user (mode 0700).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
@@ -37,6 +38,7 @@ import os
 import pathlib
 import pickle
 import platform
+import re
 import tempfile
 import warnings
 
@@ -52,7 +54,10 @@ _HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _STORED_EVENT = "/jaxgrasp/stored_program_loaded"
 # the stored programs' folder (None: not enabled) and those already loaded in this process
 _program_dir: pathlib.Path | None = None
-_loaded: dict = {}
+_loaded: collections.OrderedDict = collections.OrderedDict()
+#: stored programs kept loaded in a process, the least recently used dropped first (each
+#: holds its compiled code: a long process that meets many shapes stays bounded)
+MAX_LOADED = 64
 
 
 def version_key(jaxgrasp_version: str, jax_version: str, jaxlib_version: str) -> str:
@@ -218,7 +223,8 @@ def _program_key(fn, args, static) -> str | None:
             sig.append((a.shape, str(a.dtype), not isinstance(x, (np.ndarray, np.generic))))
     key = repr((fn.__module__, fn.__qualname__, sorted(static.items()), str(tree), sig,
                 _environment_key()))
-    return f"{fn.__qualname__.strip('_')}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.pkl"
+    stem = re.sub(r"[^A-Za-z0-9]+", "_", fn.__qualname__).strip("_") or "program"
+    return f"{stem}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.pkl"
 
 
 def stored_program(fn, args: tuple, **static):
@@ -238,7 +244,9 @@ def stored_program(fn, args: tuple, **static):
     if name is None:
         return fn(*args, **static)
     compiled = _loaded.get(name)
-    if compiled is None:
+    if compiled is not None:
+        _loaded.move_to_end(name)
+    else:
         compiled = _read_program(folder / name)
         if compiled is None:
             import jax.monitoring as monitoring
@@ -260,6 +268,8 @@ def stored_program(fn, args: tuple, **static):
             if not hits:
                 _write_program(folder / name, compiled)
         _loaded[name] = compiled
+        while len(_loaded) > MAX_LOADED:
+            _loaded.popitem(last=False)
     return compiled(*args)
 
 
