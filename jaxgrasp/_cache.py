@@ -39,10 +39,11 @@ import pathlib
 import pickle
 import platform
 import re
-import tempfile
 import warnings
 
 import numpy as np
+
+from jaxgrasp._io import atomic_path
 
 ENV_VAR = "JAXGRASP_CACHE_DIR"
 _OFF = ("", "0", "off", "false", "no", "none")
@@ -249,23 +250,12 @@ def stored_program(fn, args: tuple, **static):
     else:
         compiled = _read_program(folder / name)
         if compiled is None:
-            import jax.monitoring as monitoring
-
-            hits = []
-
-            def on_event(event, **kwargs):
-                if event == _HIT_EVENT:
-                    hits.append(event)
-
-            monitoring.register_event_listener(on_event)
-            try:
+            with count_compilations() as seen:
                 compiled = fn.trace(*args, **static).lower().compile()
-            finally:
-                monitoring.unregister_event_listener(on_event)
             # only a program compiled here is stored: one read from JAX's cache serializes
             # without some of its functions (jaxlib 0.10.2: "Function ... not found" when the
             # stored copy runs). Any cache hit meanwhile, of any thread, counts.
-            if not hits:
+            if not seen.loaded:
                 _write_program(folder / name, compiled)
         _loaded[name] = compiled
         while len(_loaded) > MAX_LOADED:
@@ -285,7 +275,7 @@ def _read_program(path: pathlib.Path):
             payload, in_tree, out_tree, execution_devices=jax.local_devices()[:1])
     except FileNotFoundError:
         return None
-    except Exception:  # noqa: BLE001 - a damaged or foreign file: compile anew, replace it
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: dropped, compiled anew
         with contextlib.suppress(OSError):
             path.unlink()
         return None
@@ -300,15 +290,10 @@ def _write_program(path: pathlib.Path, compiled) -> None:
         blob = pickle.dumps(serialize_executable.serialize(compiled))
     except Exception:  # noqa: BLE001 - not serializable (e.g. constants): JAX's cache only
         return
-    # whole or not at all: another process may read the folder meanwhile
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".pkl")
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError, UnboundLocalError):
-            os.unlink(tmp)
+    # whole or not at all: another process may read the folder meanwhile; a program that
+    # cannot be written is compiled again by the next process
+    with contextlib.suppress(OSError), atomic_path(path) as tmp:
+        tmp.write_bytes(blob)
 
 
 @dataclasses.dataclass

@@ -25,7 +25,7 @@ from jaxgrasp._batching import blocked_map, split, take, unsplit
 from jaxgrasp._cache import stored_program
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, Status, minimize_batch
-from jaxgrasp._params import QualityParams
+from jaxgrasp._params import PARAM_RULES, QualityParams
 from jaxgrasp._validate import ENGINE_RTOL
 from jaxgrasp._states import (
     ATTACHED, CONVENTIONS, DETACHED, SLIDING, decode_free, h2_configurations, selection_bases,
@@ -329,8 +329,9 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     of all grasps together, compacted into Newton batches of ``solve_chunk``
     configurations (padding is solved only in the last one), then updates each grasp's
     best and refills its buffer. A grasp's search therefore depends on its own data only:
-    the same candidates are solved, with the same result, as when it is searched alone. ``pre`` carries the per-state tables only when the batch has
-    one grasp (shared by every candidate); otherwise each candidate's grasp is gathered
+    the same candidates are solved, with the same result, as when it is searched alone.
+    ``pre`` carries the per-state tables only when the batch has one grasp (shared by every
+    candidate); otherwise each candidate's grasp is gathered
     (its non-detached contacts only when ``n_active`` bounds their number, see
     :func:`_solve_gathered`).
 
@@ -745,15 +746,11 @@ def _check_param_values(params: QualityParams):
     leaves = (params.mu, params.fmin, params.fmax, params.k)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return
-    mu, fmin, fmax, k = (np.asarray(x) for x in leaves)
-    if not np.all(mu > 0):
-        raise ValueError(f"params.mu: expected a friction coefficient > 0, got {mu}")
-    if not np.all(fmin >= 0):
-        raise ValueError(f"params.fmin: expected a minimum normal force >= 0, got {fmin}")
-    if not np.all(fmax > fmin):
-        raise ValueError(f"params.fmax: expected fmax > fmin, got fmax={fmax}, fmin={fmin}")
-    if not np.all(k > 0):
-        raise ValueError(f"params.k: expected a barrier margin > 0, got {k}")
+    p = dict(zip(("mu", "fmin", "fmax", "k"), (np.asarray(x) for x in leaves)))
+    for name, rule, what in PARAM_RULES:
+        if not np.all(rule(p)):
+            extra = f", fmin={p['fmin']}" if name == "fmax" else ""
+            raise ValueError(f"params.{name}: expected {what}, got {p[name]}{extra}")
 
 
 def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper",

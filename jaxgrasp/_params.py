@@ -12,6 +12,16 @@ import numpy as np
 from jaxgrasp import _config  # noqa: F401
 
 
+#: what each parameter of the measures must satisfy, in words: the measures
+#: (``params.<name>``) and ``jaxgrasp score`` (its options, a database's columns) check these
+PARAM_RULES = (
+    ("mu", lambda p: p["mu"] > 0, "a friction coefficient > 0"),
+    ("fmin", lambda p: p["fmin"] >= 0, "a minimum normal force >= 0"),
+    ("fmax", lambda p: p["fmax"] > p["fmin"], "a maximum force > fmin"),
+    ("k", lambda p: p["k"] > 0, "a barrier margin > 0"),
+)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class QualityParams:

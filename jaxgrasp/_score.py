@@ -285,20 +285,13 @@ def checkpoint_path(out) -> pathlib.Path:
     return _checkpoint(pathlib.Path(out))
 
 
-#: the parameters of the measures, what each must satisfy, and the words for it
-_PARAM_RULES = (
-    ("mu", lambda p: p["mu"] > 0, "a friction coefficient > 0"),
-    ("fmin", lambda p: p["fmin"] >= 0, "a minimum normal force >= 0"),
-    ("fmax", lambda p: p["fmax"] > p["fmin"], "a maximum force > fmin"),
-    ("k", lambda p: p["k"] > 0, "a barrier margin > 0"),
-)
-
-
 def check_params(params: dict, where: str | None = None) -> None:
     """Refuse impossible mu / fmin / fmax / k (scalars, or per-grasp arrays naming the first
     bad row) before anything is written. ``where``: the prefix of a per-grasp message."""
+    from jaxgrasp._params import PARAM_RULES
+
     p = {k: np.asarray(v, np.float64) for k, v in params.items()}
-    for name, rule, what in _PARAM_RULES:
+    for name, rule, what in PARAM_RULES:
         ok = rule(p) & np.isfinite(p[name])
         if np.all(ok):
             continue
@@ -436,6 +429,7 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             return c, lo, hi, mask, score_chunk(g, p, jnp.asarray(mask))
 
         def commit(item, t0):
+            nonlocal scored, rows_now
             c, lo, hi, mask, r = item
             r = jax.device_get(r)
             m = hi - lo
@@ -450,7 +444,10 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             f.flush()
             f["committed"][c] = True  # only after the chunk's rows are on disk
             f.flush()
-            return m
+            scored += 1
+            rows_now += m
+            if bar is not None:
+                bar.update(m)
 
         if stop_after is not None:
             todo = todo[:stop_after]
@@ -464,22 +461,14 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             for c in todo:
                 item = dispatch(c)
                 if pending is not None:
-                    m = commit(pending, t0)
+                    commit(pending, t0)
                     t0 = time.perf_counter()
-                    scored += 1
-                    rows_now += m
-                    if bar is not None:
-                        bar.update(m)
                 pending = item
                 if stop.requested:
                     pending = None
                     break
             if pending is not None:
-                m = commit(pending, t0)
-                scored += 1
-                rows_now += m
-                if bar is not None:
-                    bar.update(m)
+                commit(pending, t0)
         complete = bool(np.all(f["committed"][()]))
         status = f["status"][()]
         secs = f["seconds"][()][todo[:scored]]
@@ -538,16 +527,12 @@ def _summary(job, done: _Scored, seconds) -> dict:
             "status": _status_counts(done.status)}
 
 
-def _exists_error(path) -> FileExistsError:
-    return OutputExistsError(path)
-
-
 def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathlib.Path:
     """Check what of a run's output needs no database, before anything starts: the method,
     the chunk, the suffix, and that an existing ``out`` comes with resume or overwrite."""
     out = _check_output(out, method, chunk)
     if out.exists() and not (resume or overwrite):
-        raise _exists_error(out)
+        raise OutputExistsError(out)
     return out
 
 
@@ -579,7 +564,7 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
     table = _is_table(out)
     ckpt = _checkpoint(out)
     if out.exists() and not (resume or overwrite):
-        raise _exists_error(out)
+        raise OutputExistsError(out)
     if table and out.exists() and resume:
         return {"grasps": job.n, "chunks_scored": 0, "seconds": 0.0,
                 "grasps_per_s": None, "already_complete": True}
@@ -640,7 +625,7 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
     path = part_path(out, process_index, process_count)
     if out.exists():
         if not (resume or overwrite):
-            raise _exists_error(out)
+            raise OutputExistsError(out)
         if resume and not overwrite:
             if _finished(out, job):
                 return {"grasps": rows.stop - rows.start, "chunks_scored": 0, "seconds": 0.0,
@@ -649,7 +634,7 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
                               "(other database, options, or an unfinished single-process "
                               "run)")
     if path.exists() and not (resume or overwrite):
-        raise _exists_error(path)
+        raise OutputExistsError(path)
     part = dict(index=int(process_index), count=int(process_count), start=rows.start,
                 stop=rows.stop)
     _open(path, job, resume, rows, part)

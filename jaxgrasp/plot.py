@@ -87,10 +87,10 @@ def _run_name(d) -> str | None:
     run = d.get("run")
     if not run:
         return None
-    method = run["method"] if run["method"] == "pcr" else f"PGR {run['method']}"
+    method = "PCR" if run["method"] == "pcr" else f"PGR {run['method']}"
     if run["method"] == "h2":
         method += f" h={run['h']}"
-    return f"{method.upper() if method == 'pcr' else method}, {run['convention']} convention"
+    return f"{method}, {run['convention']} convention"
 
 
 def demo_figure(rows, out, convention=None):
