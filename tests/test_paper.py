@@ -17,14 +17,14 @@ def rows():
 
 def test_zero_synergy_columns_equal_fewer_synergies(hand, rows):
     # the sweep pads S with zero columns, which add no internal-force direction: the values
-    # and states are those of the first n synergies, to rounding (relative for the values of
-    # robust grasps, absolute for the PCRs of ~1e-11 that say no robust grasp exists)
+    # and states are those of the first n synergies, to rounding (at most 1.7e-11 relative,
+    # on the PCRs of ~1e-11 that say no robust grasp exists; 3e-14 on the others)
     for n in (1, 2, 3):
         g = hand.grasp(hands.reference_contacts(4), synergies=n)
         for method, fn in (("pcr", jaxgrasp.pcr), ("exact", jaxgrasp.pgr)):
             r = next(r for r in rows if r["nz"] == n and r["mu"] == 0.8 and r["method"] == method)
             ref = fn(g)
-            np.testing.assert_allclose(r["value"], float(ref.value), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(r["value"], float(ref.value), rtol=1e-10)
             assert r["states"] == "".join(map(str, ref.states.tolist()))
             assert r["status"] == "CONVERGED"
 
