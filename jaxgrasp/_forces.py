@@ -101,13 +101,18 @@ def _pivoted_basis(M, tol_of):
     return jnp.stack(qs, 1) * keep[None, :], keep
 
 
-def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
-    """The maps of a configuration up to its joint system: ``(A, ctx)``.
+def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
+               contact_space=None):
+    """The maps of a configuration up to its linear system: ``(A, rhs, ctx)``.
 
-    The maps need ``X S = A^-1 Kq S`` (``A`` (nq, nq) symmetric positive definite);
-    :func:`maps_back` finishes them from ``ctx`` and ``X S``. The two halves are split so
-    that a block of configurations can solve its systems together
-    (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
+    The maps need ``N = W X S`` with ``X S = (Kq + W^T W)^-1 Kq S``. In joint space ``A``
+    (nq, nq) = ``Kq + W^T W`` and ``rhs`` = ``Kq S``, the solution is ``X S``. With
+    ``contact_space = (Kq^-1, S)`` (worth it when the configuration has far fewer force
+    components than the hand has joints, e.g. H2's sub-problems) Woodbury's identity gives
+    ``W X S = (I + C)^-1 W S`` with ``C = W Kq^-1 W^T``: ``A`` (3 nc, 3 nc) = ``I + C``, ``rhs`` = ``W S`` and the
+    solution is ``N`` itself. :func:`maps_back` finishes the maps from ``ctx`` and the
+    solution. The two halves are split so that a block of configurations can solve its
+    systems together (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
 
     Args:
       G_blocks: (6, nc, 3) grasp matrix, column block per contact (world force).
@@ -119,6 +124,8 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
       tables: the configuration's sum of :func:`state_tables` rows, or None to form the
         products from G_C and J_C.
       rank_rtol: relative rank tolerance.
+      contact_space: None, or ``(Kq^-1, S)`` to solve in contact space (needs ``tables``
+        None).
     """
     nc = B.shape[0]
     nq = Kq.shape[0]
@@ -152,24 +159,31 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol):
     # G_K^R w = K^(1/2) Q R^-T w ; W = (I - Q Q^T) K^(1/2) J_C with Q^T K^(1/2) J_C = R^-T GKJ
     f0 = -sk * (Q @ (Rinv.T @ w))
     if tables is None:
-        # W projected twice (Gram-Schmidt) and W^T W formed from it: ``JKJ - P^T P`` would
-        # cancel most of JKJ (contact motions mostly move the object) and keep eps |JKJ| of
-        # noise
+        # W projected twice (Gram-Schmidt) and W^T W (or W Kq^-1 W^T) formed from it:
+        # ``JKJ - P^T P`` would cancel most of JKJ (contact motions mostly move the object)
+        # and keep eps |JKJ| of noise
         skJ = sk[:, None] * Jc
         P = Q.T @ skJ  # (6, nq)
         W = skJ - Q @ P
         W = W - Q @ (Q.T @ W)
-        Uq = W.T @ W
     else:
         P = Rinv.T @ GKJ  # (6, nq)
         W = None
-        Uq = JKJ - P.T @ P  # W^T W
-    Uq = 0.5 * (Uq + Uq.T)
-    return Uq + Kq, (sk, n_comp, Q, P, W, f0, feasible)
+    if contact_space is None:
+        Uq = W.T @ W if tables is None else JKJ - P.T @ P  # W^T W
+        Uq = 0.5 * (Uq + Uq.T)
+        return Uq + Kq, KqS, (sk, n_comp, Q, P, W, f0, feasible, None)
+    Kinv, S = contact_space
+    WK = W @ Kinv  # (3nc, nq)
+    C = WK @ W.T
+    C = 0.5 * (C + C.T)
+    return (jnp.eye(3 * nc, dtype=C.dtype) + C, W @ S,
+            (sk, n_comp, Q, P, W, f0, feasible, (WK, S)))
 
 
-def maps_back(ctx, XS, J_blocks, B, rank_rtol):
-    """The maps of a configuration from :func:`maps_front`'s ``ctx`` and ``X S`` (nq, nz).
+def maps_back(ctx, X, J_blocks, B, rank_rtol):
+    """The maps of a configuration from :func:`maps_front`'s ``ctx`` and the solution X of
+    its system (``X S`` (nq, nz) in joint space, ``N`` (3 nc, nz) in contact space).
 
     Returns:
       f0: (3 nc,) particular reduced force ``-G_K^R w``.
@@ -178,17 +192,23 @@ def maps_back(ctx, XS, J_blocks, B, rank_rtol):
       ycols: (nz,) bool, which columns of E are used.
       feasible: bool scalar.
     """
-    sk, n_comp, Q, P, W, f0, feasible = ctx
+    sk, n_comp, Q, P, W, f0, feasible, contact = ctx
     nc = B.shape[0]
-    nz = XS.shape[1]
+    nz = X.shape[1]
     # N = (I - Q Q^T) K^(1/2) J_C X S. Formed as a difference it cancels most of
     # K^(1/2) J_C X S (the synergies mostly move the object) and keeps a rounding residue in
     # range(Q) of eps |J_C X S| that is no internal force; one more projection removes it,
     # so that G E = 0 to working precision relative to E itself
-    if W is None:
+    if contact is not None:
+        WK, S = contact
+        N = X
+        XS = S - WK.T @ N  # (Kq + W^T W)^-1 Kq S by Woodbury, for the noise bound
+    elif W is None:
+        XS = X
         JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
         N = sk[:, None] * JXS - Q @ (P @ XS)
     else:
+        XS = X
         N = W @ XS
     N = N - Q @ (Q.T @ N)
     M = sk[:, None] * N  # spans range(P), (3nc, nz)

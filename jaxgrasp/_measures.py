@@ -90,6 +90,8 @@ class _Prepared:
     J_blocks: jax.Array  # (nc, 3, nq)
     Kq: jax.Array
     KqS: jax.Array
+    Kinv: jax.Array  # Kq^-1, for configurations solved in contact space
+    S: jax.Array
     w: jax.Array
     B: jax.Array  # (nc, 3, 3, 3)
     kc: jax.Array  # (nc, 3, 3)
@@ -139,7 +141,8 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     )
     return _Prepared(
         G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
-        KqS=grasp.Kq @ grasp.S, w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
+        KqS=grasp.Kq @ grasp.S, Kinv=spd_solve_many(grasp.Kq, jnp.eye(nq)), S=grasp.S,
+        w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
         tables=(state_tables(G.reshape(6, nc, 3), grasp.J.reshape(nc, 3, nq), B, kc, mask)
                 if tables else None),
         mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax), k=per(params.k),
@@ -147,8 +150,16 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     )
 
 
+#: a configuration (without tables) whose force components number at most this fraction of
+#: the hand's joints is solved in contact space (:func:`jaxgrasp._forces.maps_front`): a
+#: (3 nc)^2 system and a 3 nc x nq x nq product instead of an nq^2 one. H2's sub-problems of
+#: a power grasp (9 components, 21 joints): setup 10.8 -> 6.3 us and the whole solve
+#: 17.9 -> 14.1 us per configuration (one device of the 2-core machine, idle)
+CONTACT_SPACE_FRACTION = 0.5
+
+
 def _setup_front(pre: _Prepared, states, rank_rtol: float):
-    """:func:`_setup` up to the joint system (see :func:`jaxgrasp._forces.maps_front`)."""
+    """:func:`_setup` up to its linear system (see :func:`jaxgrasp._forces.maps_front`)."""
     nc = states.shape[0]
     i = jnp.arange(nc)
     s = states - 1
@@ -157,9 +168,11 @@ def _setup_front(pre: _Prepared, states, rank_rtol: float):
     if pre.tables is not None:
         onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
         tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
-    A, ctx = maps_front(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask,
-                        tables, rank_rtol)
-    return A, (ctx, B, nu)
+    contact = tables is None and 3 * nc <= CONTACT_SPACE_FRACTION * pre.Kq.shape[-1]
+    A, rhs, ctx = maps_front(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask,
+                             tables, rank_rtol,
+                             contact_space=(pre.Kinv, pre.S) if contact else None)
+    return A, rhs, (ctx, B, nu)
 
 
 def _setup_back(pre: _Prepared, states, ctx, XS, rank_rtol: float):
@@ -172,17 +185,16 @@ def _setup_back(pre: _Prepared, states, ctx, XS, rank_rtol: float):
 
 def _setup(pre: _Prepared, states, rank_rtol: float):
     """The Newton problem of configuration ``states`` (nc,) of a prepared grasp."""
-    A, ctx = _setup_front(pre, states, rank_rtol)
-    return _setup_back(pre, states, ctx, spd_solve_many(A, pre.KqS), rank_rtol)
+    A, rhs, ctx = _setup_front(pre, states, rank_rtol)
+    return _setup_back(pre, states, ctx, spd_solve_many(A, rhs), rank_rtol)
 
 
 def _setup_block(pre: _Prepared, states, rank_rtol: float, pre_axis=None):
     """:func:`_setup` of a block of configurations (n, nc), their joint systems solved
     together (batch-last elimination); ``pre_axis``: 0 when ``pre`` is batched too."""
-    A, ctx = jax.vmap(lambda p, st: _setup_front(p, st, rank_rtol),
-                      in_axes=(pre_axis, 0))(pre, states)
-    KqS = pre.KqS if pre_axis == 0 else jnp.broadcast_to(pre.KqS, (A.shape[0],) + pre.KqS.shape)
-    XS = spd_solve_many_batched(A, KqS)
+    A, rhs, ctx = jax.vmap(lambda p, st: _setup_front(p, st, rank_rtol),
+                           in_axes=(pre_axis, 0))(pre, states)
+    XS = spd_solve_many_batched(A, rhs)
     return jax.vmap(lambda p, st, c, x: _setup_back(p, st, c, x, rank_rtol),
                     in_axes=(pre_axis, 0, 0, 0))(pre, states, ctx, XS)
 
@@ -284,7 +296,8 @@ def _take_restricted(pre: _Prepared, g, idx) -> _Prepared:
         "J_blocks", "B", "kc", "nu", "mask", "mu", "fmin", "fmax", "k", "normals")}
     return dataclasses.replace(
         pre, G_blocks=jnp.moveaxis(pre.G_blocks[g[:, None], :, idx], 2, 1), Kq=pre.Kq[g],
-        KqS=pre.KqS[g], w=pre.w[g], bad=pre.bad[g], invalid=pre.invalid[g], **per_contact)
+        KqS=pre.KqS[g], Kinv=pre.Kinv[g], S=pre.S[g], w=pre.w[g], bad=pre.bad[g],
+        invalid=pre.invalid[g], **per_contact)
 
 
 def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active=None):

@@ -93,3 +93,32 @@ def test_active_first_equals_the_stable_sort():
         for h in range(1, nc + 1):
             want = np.argsort(states == 3, axis=1, kind="stable")[:, :h]
             np.testing.assert_array_equal(_active_first(jnp.asarray(states), h), want)
+
+
+def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
+    """H2's sub-problems (at most h non-detached contacts, solved on those contacts only and
+    in contact space, ``C = W Kq^-1 W^T`` by Woodbury's identity) equal the full
+    configurations solved in joint space, to 1e-10 relative."""
+    from jaxgrasp._measures import _flatten, _prepare, _solve_gathered
+
+    path = db.example_db(tmp_path / "power.h5", n=4, nc_range=(9, 15), seed=5)
+    data = db.read(path)
+    params = jaxgrasp.QualityParams()
+    flat, fparams, _, mask = _flatten(data.grasps(), params, jnp.asarray(data.mask))
+    rng = np.random.default_rng(2)
+    n, h = 256, 3
+    gid = rng.integers(0, 4, n)
+    states = np.full((n, data.nc), 3, np.int32)
+    for r in range(n):  # 1 ... h active contacts; the first half all attached
+        real = np.flatnonzero(data.mask[gid[r]])
+        active = rng.choice(real, rng.integers(1, h + 1), replace=False)
+        states[r, active] = 1 if r < n // 2 else rng.integers(1, 3, active.size)
+    for convention in ("paper", "syngrasp"):
+        pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=False))(flat, fparams)
+        args = (pre, jnp.asarray(gid), jnp.asarray(states), params)
+        sub = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a, n_active=h))(*args))
+        full = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a))(*args))
+        assert np.sum(full["value"] > 0) > n // 4
+        np.testing.assert_array_equal(sub["feasible"], full["feasible"])
+        np.testing.assert_array_equal(sub["status"], full["status"])
+        np.testing.assert_allclose(sub["value"], full["value"], rtol=1e-10, atol=0)
