@@ -90,7 +90,9 @@ class _Prepared:
     J_blocks: jax.Array  # (nc, 3, nq)
     Kq: jax.Array
     KqS: jax.Array
-    Kinv: jax.Array  # Kq^-1, for configurations solved in contact space
+    # Kq^-1 where configurations are solved in contact space (H2's sub-problems of a batch,
+    # see CONTACT_SPACE_FRACTION), else None
+    Kinv: jax.Array | None
     S: jax.Array
     w: jax.Array
     B: jax.Array  # (nc, 3, 3, 3)
@@ -141,7 +143,7 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     )
     return _Prepared(
         G_blocks=G.reshape(6, nc, 3), J_blocks=grasp.J.reshape(nc, 3, nq), Kq=grasp.Kq,
-        KqS=grasp.Kq @ grasp.S, Kinv=spd_solve_many(grasp.Kq, jnp.eye(nq)), S=grasp.S,
+        KqS=grasp.Kq @ grasp.S, Kinv=None, S=grasp.S,
         w=grasp.w, B=B, kc=kc, nu=nu, mask=mask,
         tables=(state_tables(G.reshape(6, nc, 3), grasp.J.reshape(nc, 3, nq), B, kc, mask)
                 if tables else None),
@@ -150,12 +152,22 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
     )
 
 
-#: a configuration (without tables) whose force components number at most this fraction of
-#: the hand's joints is solved in contact space (:func:`jaxgrasp._forces.maps_front`): a
+#: a configuration (of a prepared grasp that has ``Kinv``, without tables) whose force
+#: components number at most this fraction of the hand's joints is solved in contact space (:func:`jaxgrasp._forces.maps_front`): a
 #: (3 nc)^2 system and a 3 nc x nq x nq product instead of an nq^2 one. H2's sub-problems of
 #: a power grasp (9 components, 21 joints): setup 10.8 -> 6.3 us and the whole solve
 #: 17.9 -> 14.1 us per configuration (one device of the 2-core machine, idle)
 CONTACT_SPACE_FRACTION = 0.5
+
+
+def with_inverse_stiffness(pre: _Prepared) -> _Prepared:
+    """A batch of prepared grasps (n leading) with ``Kinv``, so that their small
+    configurations are solved in contact space; the n systems are eliminated together
+    (batch last: computed per grasp under ``vmap`` it cost about as much as it saves)."""
+    eye = jnp.eye(pre.Kq.shape[-1], dtype=pre.Kq.dtype)
+    Kinv = blocked_map(
+        lambda Kq: spd_solve_many_batched(Kq, jnp.broadcast_to(eye, Kq.shape)), pre.Kq)
+    return dataclasses.replace(pre, Kinv=Kinv)
 
 
 def _setup_front(pre: _Prepared, states, rank_rtol: float):
@@ -168,7 +180,8 @@ def _setup_front(pre: _Prepared, states, rank_rtol: float):
     if pre.tables is not None:
         onehot = (s[:, None] == jnp.arange(2)).astype(pre.tables.dtype)
         tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
-    contact = tables is None and 3 * nc <= CONTACT_SPACE_FRACTION * pre.Kq.shape[-1]
+    contact = (pre.Kinv is not None and tables is None
+               and 3 * nc <= CONTACT_SPACE_FRACTION * pre.Kq.shape[-1])
     A, rhs, ctx = maps_front(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask,
                              tables, rank_rtol,
                              contact_space=(pre.Kinv, pre.S) if contact else None)
@@ -296,7 +309,8 @@ def _take_restricted(pre: _Prepared, g, idx) -> _Prepared:
         "J_blocks", "B", "kc", "nu", "mask", "mu", "fmin", "fmax", "k", "normals")}
     return dataclasses.replace(
         pre, G_blocks=jnp.moveaxis(pre.G_blocks[g[:, None], :, idx], 2, 1), Kq=pre.Kq[g],
-        KqS=pre.KqS[g], Kinv=pre.Kinv[g], S=pre.S[g], w=pre.w[g], bad=pre.bad[g],
+        KqS=pre.KqS[g], Kinv=None if pre.Kinv is None else pre.Kinv[g], S=pre.S[g],
+        w=pre.w[g], bad=pre.bad[g],
         invalid=pre.invalid[g], **per_contact)
 
 
@@ -579,6 +593,8 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
     sgrasp, sparams = lax.stop_gradient((grasp, params))
     # per-state tables pay off only when every candidate shares them (one grasp)
     pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=n == 1))(sgrasp, sparams)
+    if n_active is not None and n > 1:
+        pre = with_inverse_stiffness(pre)
     bounds = jax.vmap(_bounds)(pre)
     shared = (pre, bounds, sparams, free, mask, table)
 

@@ -99,7 +99,7 @@ def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
     """H2's sub-problems (at most h non-detached contacts, solved on those contacts only and
     in contact space, ``C = W Kq^-1 W^T`` by Woodbury's identity) equal the full
     configurations solved in joint space, to 1e-10 relative."""
-    from jaxgrasp._measures import _flatten, _prepare, _solve_gathered
+    from jaxgrasp._measures import _flatten, _prepare, _solve_gathered, with_inverse_stiffness
 
     path = db.example_db(tmp_path / "power.h5", n=4, nc_range=(9, 15), seed=5)
     data = db.read(path)
@@ -115,9 +115,10 @@ def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
         states[r, active] = 1 if r < n // 2 else rng.integers(1, 3, active.size)
     for convention in ("paper", "syngrasp"):
         pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=False))(flat, fparams)
-        args = (pre, jnp.asarray(gid), jnp.asarray(states), params)
-        sub = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a, n_active=h))(*args))
-        full = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a))(*args))
+        args = (jnp.asarray(gid), jnp.asarray(states), params)
+        sub = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a, n_active=h))(
+            with_inverse_stiffness(pre), *args))
+        full = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a))(pre, *args))
         assert np.sum(full["value"] > 0) > n // 4
         np.testing.assert_array_equal(sub["feasible"], full["feasible"])
         np.testing.assert_array_equal(sub["status"], full["status"])
