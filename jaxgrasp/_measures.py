@@ -498,6 +498,10 @@ def _nothing_found():
 #: configurations per compacted Newton batch when the candidates of several grasps share
 #: one queue (as the chunk of a single grasp's search)
 SOLVE_CHUNK = 1024
+#: the same for H2's sub-problems (at most h non-detached contacts): they are so small that
+#: a larger Newton batch amortises the per-operation cost of each step, where full problems
+#: in such a batch would leave the cache (README, Performance)
+SUB_SOLVE_CHUNK = 4096
 
 #: candidates per grasp in its first round (before it has a best value); each later round
 #: takes twice as many, up to the chunk
@@ -603,7 +607,8 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
         gen, span, count = _batch_generator(nc, table, free, mask)
         edges = jax.vmap(lambda bd, c: _bands(bd, c, BAND_MIN))(bounds, count)
         return _search(pre, bounds, params, gen, span, chunk, prune, d, n_parts,
-                       (edges[:, b], edges[:, b + 1]), found, min(n * chunk, SOLVE_CHUNK),
+                       (edges[:, b], edges[:, b + 1]), found,
+                       min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK),
                        n_active)
 
     if n_dev == 1:
