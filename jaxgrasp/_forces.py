@@ -109,10 +109,11 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
     (nq, nq) = ``Kq + W^T W`` and ``rhs`` = ``Kq S``, the solution is ``X S``. With
     ``contact_space = (Kq^-1, S)`` (worth it when the configuration has far fewer force
     components than the hand has joints, e.g. H2's sub-problems) Woodbury's identity gives
-    ``W X S = (I + C)^-1 W S`` with ``C = W Kq^-1 W^T``: ``A`` (3 nc, 3 nc) = ``I + C``, ``rhs`` = ``W S`` and the
-    solution is ``N`` itself. :func:`maps_back` finishes the maps from ``ctx`` and the
-    solution. The two halves are split so that a block of configurations can solve its
-    systems together (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
+    ``W X S = (I + C)^-1 W S`` with ``C = W Kq^-1 W^T``: ``A`` (3 nc, 3 nc) = ``I + C``,
+    ``rhs`` = ``W S`` and the solution is ``N`` itself. :func:`maps_back` finishes the maps
+    from ``ctx`` and the solution. The two halves are split so that a block of
+    configurations can solve its systems together
+    (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
 
     Args:
       G_blocks: (6, nc, 3) grasp matrix, column block per contact (world force).
@@ -199,16 +200,15 @@ def maps_back(ctx, X, J_blocks, B, rank_rtol):
     # K^(1/2) J_C X S (the synergies mostly move the object) and keeps a rounding residue in
     # range(Q) of eps |J_C X S| that is no internal force; one more projection removes it,
     # so that G E = 0 to working precision relative to E itself
+    XS = X
     if contact is not None:
         WK, S = contact
         N = X
         XS = S - WK.T @ N  # (Kq + W^T W)^-1 Kq S by Woodbury, for the noise bound
     elif W is None:
-        XS = X
         JXS = jnp.einsum("ikl,ikz->ilz", B, J_blocks @ XS).reshape(3 * nc, nz)  # J_C X S
         N = sk[:, None] * JXS - Q @ (P @ XS)
     else:
-        XS = X
         N = W @ XS
     N = N - Q @ (Q.T @ N)
     M = sk[:, None] * N  # spans range(P), (3nc, nz)

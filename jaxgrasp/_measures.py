@@ -153,10 +153,10 @@ def _prepare(grasp: Grasp, params: QualityParams, convention: str,
 
 
 #: a configuration (of a prepared grasp that has ``Kinv``, without tables) whose force
-#: components number at most this fraction of the hand's joints is solved in contact space (:func:`jaxgrasp._forces.maps_front`): a
-#: (3 nc)^2 system and a 3 nc x nq x nq product instead of an nq^2 one. H2's sub-problems of
-#: a power grasp (9 components, 21 joints): setup 10.8 -> 6.3 us and the whole solve
-#: 17.9 -> 14.1 us per configuration (one device of the 2-core machine, idle)
+#: components number at most this fraction of the hand's joints is solved in contact space
+#: (:func:`jaxgrasp._forces.maps_front`): a (3 nc)^2 system instead of the nq^2 joint
+#: system, for the price of the product ``W Kq^-1``, which pays when 3 nc is well below nq
+#: (measured: README, Performance)
 CONTACT_SPACE_FRACTION = 0.5
 
 
@@ -310,8 +310,7 @@ def _take_restricted(pre: _Prepared, g, idx) -> _Prepared:
     return dataclasses.replace(
         pre, G_blocks=jnp.moveaxis(pre.G_blocks[g[:, None], :, idx], 2, 1), Kq=pre.Kq[g],
         KqS=pre.KqS[g], Kinv=None if pre.Kinv is None else pre.Kinv[g], S=pre.S[g],
-        w=pre.w[g], bad=pre.bad[g],
-        invalid=pre.invalid[g], **per_contact)
+        w=pre.w[g], bad=pre.bad[g], invalid=pre.invalid[g], **per_contact)
 
 
 def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active=None):
