@@ -55,6 +55,7 @@ _SHRINK = 0.25
 _ARMIJO = 1e-4
 _MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
 _START_SCALES = np.array([1.0, 0.0, 0.25, 0.5, 2.0, 4.0, 0.0625])
+_AXIS_SCALES = np.array([1.0, 0.5, 0.75, 1.5, 2.0, 0.25, 4.0, 0.125])
 _APEX = 1e-9  # a contact force below this times (k + the largest force) is at its apex
 
 
@@ -103,16 +104,32 @@ def _model(f0, E, nu, active, attached, mu, fmin, fmax, k):
     return value, full, line
 
 
+def _least_squares(a, b, ycols):
+    """``argmin_y |a y - b|`` over the used columns (a tiny ridge keeps it regular)."""
+    AtA = a.T @ a
+    reg = 1e-9 * (jnp.trace(AtA) + 1e-300) / a.shape[1]
+    AtA = AtA + jnp.diag(jnp.where(ycols, reg, 1.0))
+    return spd_solve(AtA, a.T @ b) * ycols
+
+
 def start_point(f0, E, ycols, nu, active, fmin, fmax):
     """A starting y: normal forces closest (least squares) to ``(fmin + fmax) / 2``."""
     nc = nu.shape[0]
     Eb = E.reshape(nc, 3, -1)
     a = jnp.einsum("ikz,ik->iz", Eb, nu) * active[:, None]
     b = (0.5 * (fmin + fmax) - jnp.sum(f0.reshape(nc, 3) * nu, -1)) * active
-    AtA = a.T @ a
-    reg = 1e-9 * (jnp.trace(AtA) + 1e-300) / a.shape[1]
-    AtA = AtA + jnp.diag(jnp.where(ycols, reg, 1.0))
-    return spd_solve(AtA, a.T @ b) * ycols
+    return _least_squares(a, b, ycols)
+
+
+def axis_point(f0, E, ycols, nu, active, fmin, fmax):
+    """A starting y: forces closest (least squares) to ``(fmin + fmax) / 2`` along each
+    active contact's normal, i.e. also with the least tangential force (the axis of the
+    friction cone, where friction and both force limits are farthest)."""
+    nc = nu.shape[0]
+    on = active[:, None]
+    a = (E.reshape(nc, 3, -1) * on[:, :, None]).reshape(3 * nc, -1)
+    b = ((0.5 * (fmin + fmax))[:, None] * nu - f0.reshape(nc, 3)) * on
+    return _least_squares(a, b.reshape(3 * nc), ycols)
 
 
 @jax.tree_util.register_dataclass
@@ -186,22 +203,28 @@ def off_apex(pb: Problem, y):
 def init_state(pb: Problem, rtol) -> _State:
     """Newton state at the start point (unbatched).
 
-    The start is the best (lowest V) of the least-squares point of :func:`start_point` and
-    its multiples 0, 1/4, 1/2, 2, 4, 1/16 that are off the apex of every cone
-    (:func:`off_apex`; all of them if none is): seven cost evaluations that shorten the
-    slowest solves (exact PGR nc = 10: 3.7 s -> 3.0 s measured side by side for the first
-    six). Under a zero wrench the multiple 0 is the apex of every contact; 1/16 stands in
-    for it as a start of low forces (it takes fewer Newton steps than the apex start did
-    where that start converged: docs/model.md, Convergence).
+    The start is the best (lowest V) of two least-squares points and multiples of each that
+    are off the apex of every cone (:func:`off_apex`; all of them if none is): the point of
+    :func:`start_point` (normal forces only) times 1, 0, 1/4, 1/2, 2, 4, 1/16, and the point
+    of :func:`axis_point` (whole forces on the cone axes) times 1, 1/2, 3/4, 3/2, 2, 1/4, 4,
+    1/8. Fifteen cost evaluations, each of the barriers only, against Newton steps that form
+    a Hessian: a start near the optimum's level of V saves steps of the damped phase
+    (docs/model.md, Convergence). Under a zero wrench the multiple 0 is the apex of every
+    contact; 1/16 stands in for it as a start of low forces.
     """
     full, line, direction, status_of = _functions(pb, rtol)
     y_ls = start_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
-    # the least-squares point and scalings of it: keep the one of lowest V off the apex
-    scales = jnp.asarray(_START_SCALES, y_ls.dtype)
-    V0 = jax.vmap(line(jnp.zeros_like(y_ls), y_ls))(scales)
-    ok = jax.vmap(lambda s: off_apex(pb, s * y_ls))(scales)
+    y_ax = axis_point(pb.f0, pb.E, pb.ycols, pb.nu, pb.active, pb.fmin, pb.fmax)
+    zero = jnp.zeros_like(y_ls)
+    V0, cands = [], []
+    for point, scales in ((y_ls, _START_SCALES), (y_ax, _AXIS_SCALES)):
+        scales = jnp.asarray(scales, point.dtype)
+        V0.append(jax.vmap(line(zero, point))(scales))
+        cands.append(scales[:, None] * point)
+    V0, cands = jnp.concatenate(V0), jnp.concatenate(cands)
+    ok = jax.vmap(lambda y: off_apex(pb, y))(cands)
     ok = ok | ~jnp.any(ok)
-    y = scales[jnp.argmin(jnp.where(ok, V0, jnp.inf))] * y_ls
+    y = cands[jnp.argmin(jnp.where(ok, V0, jnp.inf))]
     V, g, H = full(y)
     dy, dec2 = direction(g, H)
     return _State(y, V, g, dy, dec2, jnp.ones_like(V), jnp.int32(0), status_of(V, g, dec2))

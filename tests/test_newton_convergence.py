@@ -80,3 +80,32 @@ def test_h2_pgr_converges(grasp):
     assert int(p.n_feasible) == 20
     assert p.states.tolist() == [1, 3, 3, 1, 3, 1]
     assert float(p.value) == pytest.approx(PGR_REF, rel=1e-9)
+
+
+def test_axis_start_puts_reachable_forces_on_the_cone_axes():
+    """Where every force can be reached (E spans the active contacts' components), the axis
+    start gives each active contact the force ``(fmin + fmax) / 2`` along its normal, and the
+    detached contact no say in the fit."""
+    rng = np.random.default_rng(3)
+    nc = 3
+    nu = rng.normal(size=(nc, 3))
+    nu /= np.linalg.norm(nu, axis=1, keepdims=True)
+    active = np.array([True, True, False])
+    E = np.zeros((3 * nc, 6))
+    E[:6] = np.linalg.qr(rng.normal(size=(6, 6)))[0]  # the two active contacts' components
+    E[6:] = rng.normal(size=(3, 6))  # the detached contact's rows: ignored by the fit
+    f0 = rng.normal(size=3 * nc)
+    fmin, fmax = np.array([1.0, 2.0, 3.0]), np.array([30.0, 10.0, 50.0])
+    y = _newton.axis_point(jnp.asarray(f0), jnp.asarray(E), jnp.ones(6, bool), jnp.asarray(nu),
+                           jnp.asarray(active), jnp.asarray(fmin), jnp.asarray(fmax))
+    f = (f0 + E @ np.asarray(y)).reshape(nc, 3)
+    want = (0.5 * (fmin + fmax))[:, None] * nu
+    np.testing.assert_allclose(f[active], want[active], rtol=0, atol=1e-7)
+    # the normal-force start fits the normal components only: its tangential forces differ
+    y_ls = _newton.start_point(jnp.asarray(f0), jnp.asarray(E), jnp.ones(6, bool),
+                               jnp.asarray(nu), jnp.asarray(active), jnp.asarray(fmin),
+                               jnp.asarray(fmax))
+    f_ls = (f0 + E @ np.asarray(y_ls)).reshape(nc, 3)
+    np.testing.assert_allclose(np.sum(f_ls * nu, 1)[active], 0.5 * (fmin + fmax)[active],
+                               atol=1e-7)
+    assert np.max(np.abs(f_ls[active] - want[active])) > 1e-3
