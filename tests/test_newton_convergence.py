@@ -85,7 +85,7 @@ def test_h2_pgr_converges(grasp):
 def test_axis_start_puts_reachable_forces_on_the_cone_axes():
     """Where every force can be reached (E spans the active contacts' components), the axis
     start gives each active contact the force ``(fmin + fmax) / 2`` along its normal, and the
-    detached contact no say in the fit."""
+    detached contact's rows have no say in the fit."""
     rng = np.random.default_rng(3)
     nc = 3
     nu = rng.normal(size=(nc, 3))
