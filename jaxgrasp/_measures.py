@@ -19,6 +19,7 @@ except ImportError:  # older JAX
 
 from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
+from jaxgrasp._dual import bound_of, dual_bound_terms, multiplier
 from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._batching import blocked_map, split, take, unsplit
@@ -340,7 +341,7 @@ def _solve_gathered(pre: _Prepared, gid, states, params: QualityParams, n_active
 
 
 def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, found,
-            solve_chunk, n_active=None):
+            solve_chunk, n_active=None, dual_bound=False):
     """Search the candidates of a batch of grasps as one work queue.
 
     Grasp g's candidates are ``gen(g, index)``, index in [0, span[g]), and those whose V
@@ -364,12 +365,20 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     ``bounds`` is :func:`_bounds` of ``pre`` (batched); ``found`` (a dict as returned, each
     entry (n,)) is the search so far; ties keep the lowest index (the enumeration order).
 
+    With ``dual_bound`` and ``n_active`` (H2: every candidate attaches ``n_active`` contacts
+    and detaches the rest), a grasp whose best value improves in a round that leaves
+    candidates to screen also gets the dual bound of its new best (:mod:`jaxgrasp._dual`),
+    and ``prune`` uses the larger of the two bounds, both valid: the same best is found
+    with fewer solves. The bands stay those of the screen's own bound, which does not
+    change during the search, so that every candidate belongs to exactly one band.
+
     Returns a dict of per-grasp arrays: the best value and index, the candidates solved, the
     feasible ones among them, those whose solve did not converge, and the largest value
     those could still reach.
     """
     n = span.shape[0]
     nc = pre.mu.shape[-1]
+    dual = n_active is not None and dual_bound
     # the survivors taken do not depend on the screening block (always the first ones in
     # index order); a large block suits one long search, a small one many short searches
     # under vmap (each sorts its block)
@@ -385,9 +394,19 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         return jnp.where(best_v > 0, 1.0 / jnp.where(best_v > 0, best_v, 1.0),
                          jnp.inf) if prune else jnp.full_like(best_v, jnp.inf)
 
-    def fill_one(g, cursor, limit, quota):
+    def screen(g, i, psi, offset):
+        """Whether candidate i of grasp g can be feasible, its V bound (which places it in
+        a band) and the V bound it is pruned by (with the dual bound, the larger)."""
+        possible, lb = _screen(gen(g, i), least_att[g], least_sl[g])
+        if not dual:
+            return possible, lb, lb
+        att = gen(g, i) == ATTACHED
+        return possible, lb, jnp.maximum(lb, jnp.where(jnp.sum(att) == n_active,
+                                                       bound_of(att, psi, offset), -jnp.inf))
+
+    def fill_one(g, cursor, limit, quota, psi, offset):
         """Grasp g's next ``quota`` (<= chunk) survivors from ``cursor`` on: (indices, how
-        many, cursor)."""
+        many, cursor); ``psi, offset``: its dual bound terms."""
         lo, hi = band[0][g], band[1][g]
 
         def cond(f):
@@ -399,9 +418,8 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             pos = cur + jnp.arange(block, dtype=jnp.int64)
             valid = pos < n_mine[g]
             idx = part + n_parts * jnp.where(valid, pos, 0)
-            possible, lb = jax.vmap(
-                lambda i: _screen(gen(g, i), least_att[g], least_sl[g]))(idx)
-            keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb > limit)
+            possible, lb, lb_prune = jax.vmap(lambda i: screen(g, i, psi, offset))(idx)
+            keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb_prune > limit)
             order = jnp.argsort(~keep, stable=True)[:adds]
             k = jnp.sum(keep)
             room = quota - k_in
@@ -420,14 +438,27 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         return jnp.minimum(jnp.int64(chunk),
                            FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
 
+    h = n_active if dual else 1
+
+    def forces(sol, states):
+        """(m, h, 3) world forces of the attached contacts (H2's contacts, in index order)."""
+        if not dual:
+            return jnp.zeros(states.shape[:1] + (1, 3))
+        lam = sol["lam"].reshape(states.shape[0], -1, 3)
+        if lam.shape[1] == h:  # solved on its attached contacts only
+            return lam
+        return jnp.take_along_axis(lam, _active_first(states, h)[:, :, None], axis=1)
+
     def solve(idx, taken):
-        """(value, feasible, good, upper estimate), each (n, chunk), of the taken slots."""
+        """(value, feasible, good, upper estimate), each (n, chunk), and the forces of the
+        attached contacts (n, chunk, h, 3) of the taken slots."""
         if n == 1:
             states = jax.vmap(lambda i: gen(0, i))(jnp.where(taken[0], idx[0], 0))
             pre0 = take(pre, 0)
-            sol = _solve_many(pre0, jnp.where(taken[0][:, None], states, idle), params)
+            states = jnp.where(taken[0][:, None], states, idle)
+            sol = _solve_many(pre0, states, params)
             return tuple(x[None] for x in (sol["value"], sol["feasible"], sol["good"],
-                                           _upper_estimate(sol)))
+                                           _upper_estimate(sol), forces(sol, states)))
         size = n * chunk
         flat = taken.reshape(size)
         total = jnp.sum(flat)
@@ -435,7 +466,8 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
         dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
         flat_idx = idx.reshape(size)
-        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size))
+        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size),
+               jnp.zeros((size, h, 3)))
 
         def body(c):
             j, out = c
@@ -443,17 +475,39 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             ok = rows < total
             src = dense[jnp.minimum(rows, size - 1)]
             g = src // chunk
-            states = jax.vmap(gen)(g, flat_idx[src])
-            sol = _solve_gathered(pre, g, jnp.where(ok[:, None], states, idle), params,
-                                  n_active)
+            states = jnp.where(ok[:, None], jax.vmap(gen)(g, flat_idx[src]), idle)
+            sol = _solve_gathered(pre, g, states, params, n_active)
             dst = jnp.where(ok, src, size)
-            new = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol))
+            new = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol),
+                   forces(sol, states))
             out = tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
             return j + 1, out
 
         _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, body,
                                 (jnp.int64(0), out))
-        return tuple(x.reshape(n, chunk) for x in out)
+        return tuple(x.reshape((n, chunk) + x.shape[1:]) for x in out)
+
+    def dual_terms(c, better, ij, lam):
+        """Each grasp's ``(psi, offset)``, renewed from its new best where it improved in a
+        round that leaves candidates to screen."""
+        renew = better & (c["cursor"] < n_mine)
+
+        def update(_):
+            sub = _active_first(jax.vmap(gen)(grasps, ij), h)  # (n, h) its contacts
+            at = (grasps[:, None], sub)
+            Gs = jnp.moveaxis(pre.G_blocks[grasps[:, None], :, sub], 2, 1)
+            nu = jax.vmap(multiplier)(Gs, lam, pre.normals[at], pre.mu[at], pre.fmin[at],
+                                      pre.fmax[at], pre.k[at])
+            # warm started from the minimisers of the grasp's previous multiplier
+            psi, offset, f_new = jax.vmap(lambda *a: dual_bound_terms(*a[:-1], h, a[-1]))(
+                pre.G_blocks, pre.normals, pre.w, pre.mu, pre.fmin, pre.fmax, pre.k, nu,
+                c["f_dual"])
+            return (jnp.where(renew[:, None], psi, c["psi"]),
+                    jnp.where(renew, offset, c["offset"]),
+                    jnp.where(renew[:, None, None], f_new, c["f_dual"]))
+
+        return lax.cond(jnp.any(renew), update,
+                        lambda _: (c["psi"], c["offset"], c["f_dual"]), None)
 
     def cond(c):
         return jnp.any(c["n"] > 0)
@@ -461,7 +515,7 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     def body(c):
         idx, nb = c["idx"], c["n"]
         taken = slots[None, :] < nb[:, None]
-        value, feasible, good, upper = solve(idx, taken)
+        value, feasible, good, upper, lam = solve(idx, taken)
         v = jnp.where(taken, value, -jnp.inf)
         j = jnp.argmax(v, axis=1)  # the first of each grasp's best: the lowest index
         vj, ij = v[grasps, j], idx[grasps, j]
@@ -469,8 +523,13 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         unconv = taken & feasible & ~good
         best_v = jnp.where(better, vj, c["best_v"])
         rounds = c["rounds"] + 1
-        nxt, n_nxt, cursor = fill(grasps, c["cursor"], v_limit(best_v), quota(rounds))
-        return dict(
+        if dual:
+            psi, offset, f_dual = dual_terms(c, better & (vj > 0), ij, lam[grasps, j])
+        else:
+            psi, offset, f_dual = c["psi"], c["offset"], c["f_dual"]
+        nxt, n_nxt, cursor = fill(grasps, c["cursor"], v_limit(best_v), quota(rounds), psi,
+                                  offset)
+        return dict(psi=psi, offset=offset, f_dual=f_dual,
             idx=nxt, n=n_nxt, cursor=cursor, rounds=rounds, best_v=best_v,
             best_i=jnp.where(better, ij, c["best_i"]),
             n_solved=c["n_solved"] + nb,
@@ -482,9 +541,15 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
 
     # rounds start small only while a grasp has no best value yet
     rounds = jnp.where(found["best_v"] > 0, 32, 0).astype(jnp.int64)
+    # no dual bound yet: -inf (the screen's own bound alone)
+    psi, offset = jnp.zeros((n, nc)), jnp.full((n,), -jnp.inf)
+    # the first multiplier's Newton solves start at the point of the least terms
+    f_dual = (pre.normals * (0.5 * (pre.fmin + pre.fmax))[..., None] if dual
+              else jnp.zeros((n, 1, 3)))
     idx, nb, cursor = fill(grasps, jnp.zeros(n, jnp.int64), v_limit(found["best_v"]),
-                           quota(rounds))
-    out = lax.while_loop(cond, body, dict(found, idx=idx, n=nb, cursor=cursor, rounds=rounds))
+                           quota(rounds), psi, offset)
+    out = lax.while_loop(cond, body, dict(found, idx=idx, n=nb, cursor=cursor, rounds=rounds,
+                                          psi=psi, offset=offset, f_dual=f_dual))
     return {k: out[k] for k in found}
 
 
@@ -600,6 +665,9 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
         pre = with_inverse_stiffness(pre)
     bounds = jax.vmap(_bounds)(pre)
     shared = (pre, bounds, sparams, free, mask, table)
+    # H2's dual bound needs a best value first: worth it only past the first round
+    dual_bound = (prune and n_active is not None and table is not None
+                  and table.shape[0] > FIRST_ROUND)
 
     def sweep(b, found, d, n_parts, shared):
         pre, bounds, params, free, mask, table = shared
@@ -608,7 +676,7 @@ def _pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev
         return _search(pre, bounds, params, gen, span, chunk, prune, d, n_parts,
                        (edges[:, b], edges[:, b + 1]), found,
                        min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK),
-                       n_active)
+                       n_active, dual_bound)
 
     if n_dev == 1:
         def step(b, found):
@@ -865,7 +933,8 @@ def pgr(
         ``SOLVE_CHUNK``; a grasp's result does not depend on the other grasps of its batch.
       allow_large: permit exact enumeration above ``EXACT_NC_LIMIT`` contacts.
       prune: skip the configurations whose lower bound on V shows they cannot beat the best
-        found so far (exact: the result is the same; ``n_solved`` counts what was solved).
+        found so far (H2 also uses a dual bound from the best so far, docs/model.md; exact:
+        the result is the same; ``n_solved`` counts what was solved).
       devices: how many local devices share the candidates (default: all of them).
       contact_mask: optional (..., nc) bools, False for padding: a grasp stored with fewer
         real contacts than nc (a database padded to a common nc). Padded contacts are
