@@ -75,16 +75,23 @@ def barrier_cost(f, nu, active, attached, mu, fmin, fmax, k):
                    k)
 
 
-def cost_of(r2, fn, active, attached, mu, fmin, fmax, k):
-    """:func:`barrier_cost` from each contact's squared force ``r2`` and normal force ``fn``
-    (``r2`` is clamped at 0: it may come from an expansion with rounding)."""
+def contact_values(r2, fn, active, attached, mu, fmin, fmax, k):
+    """Each contact's barrier terms from its squared force ``r2`` and normal force ``fn``
+    (``r2`` is clamped at 0: it may come from an expansion with rounding); 0 where not
+    active, no friction term where not attached."""
     alpha = 1.0 / jnp.sqrt(1.0 + mu**2)
     pos = r2 > 0
     r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
     p1 = barrier(fmin - fn, k)[0]
     p2 = barrier(r - fmax, k)[0]
     p3 = barrier(alpha * r - fn, k)[0]
-    v = jnp.where(active, p1 + p2, 0.0) + jnp.where(active & attached, p3, 0.0)
+    return jnp.where(active, p1 + p2, 0.0) + jnp.where(active & attached, p3, 0.0)
+
+
+def cost_of(r2, fn, active, attached, mu, fmin, fmax, k):
+    """:func:`barrier_cost` from each contact's squared force ``r2`` and normal force
+    ``fn``: the mean of :func:`contact_values` over the active contacts."""
+    v = contact_values(r2, fn, active, attached, mu, fmin, fmax, k)
     return jnp.sum(v) / jnp.maximum(jnp.sum(active), 1)
 
 

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxgrasp._cost import barrier, contact_terms
+from jaxgrasp._cost import contact_terms, contact_values
 from jaxgrasp._linalg import spd_solve
 
 #: Newton iterations of each psi_i at most; a contact that has not converged by then
@@ -55,14 +55,17 @@ def multiplier(G_blocks, lam, normals, mu, fmin, fmax, k):
     return spd_solve(Ga @ Ga.T, -(Ga @ g.reshape(3 * h)) / h)
 
 
+def least_terms_point(normals, fmin, fmax):
+    """(m, 3) the forces of an attached contact's least terms' bound: the normal force at
+    (fmin + fmax)/2 (a start for :func:`conjugate_bounds`)."""
+    return normals * (0.5 * (fmin + fmax))[..., None]
+
+
 def _terms(f, normals, mu, fmin, fmax, k):
     """The barrier terms of attached contacts (m,) at world forces f (m, 3)."""
-    alpha = 1.0 / jnp.sqrt(1.0 + mu**2)
-    r2 = jnp.sum(f * f, -1)
-    r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
-    fn = jnp.sum(f * normals, -1)
-    return (barrier(fmin - fn, k)[0] + barrier(r - fmax, k)[0]
-            + barrier(alpha * r - fn, k)[0])
+    on = jnp.ones(f.shape[0], bool)
+    return contact_values(jnp.sum(f * f, -1), jnp.sum(f * normals, -1), on, on, mu, fmin,
+                          fmax, k)
 
 
 def conjugate_bounds(c, normals, mu, fmin, fmax, k, h, f0=None):
@@ -123,7 +126,7 @@ def conjugate_bounds(c, normals, mu, fmin, fmax, k, h, f0=None):
                 jnp.where(moved, size_new, size))
 
     if f0 is None:
-        f0 = normals * (0.5 * (fmin + fmax))[:, None]
+        f0 = least_terms_point(normals, fmin, fmax)
     _, f, _, dec, F, size = lax.while_loop(cond, body, (0, f0) + newton(f0))
     ok = jnp.isfinite(F) & (dec >= 0) & ~running(dec, size)
     return jnp.where(ok, F - 5.0 * dec - MARGIN_RTOL * size, -jnp.inf), f

@@ -19,7 +19,7 @@ except ImportError:  # older JAX
 
 from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
-from jaxgrasp._dual import bound_of, dual_bound_terms, multiplier
+from jaxgrasp._dual import bound_of, dual_bound_terms, least_terms_point, multiplier
 from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._batching import blocked_map, split, take, unsplit
@@ -397,10 +397,11 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     def screen(g, i, psi, offset):
         """Whether candidate i of grasp g can be feasible, its V bound (which places it in
         a band) and the V bound it is pruned by (with the dual bound, the larger)."""
-        possible, lb = _screen(gen(g, i), least_att[g], least_sl[g])
+        states = gen(g, i)
+        possible, lb = _screen(states, least_att[g], least_sl[g])
         if not dual:
             return possible, lb, lb
-        att = gen(g, i) == ATTACHED
+        att = states == ATTACHED
         return possible, lb, jnp.maximum(lb, jnp.where(jnp.sum(att) == n_active,
                                                        bound_of(att, psi, offset), -jnp.inf))
 
@@ -440,25 +441,25 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
 
     h = n_active if dual else 1
 
-    def forces(sol, states):
-        """(m, h, 3) world forces of the attached contacts (H2's contacts, in index order)."""
+    def outputs(sol, states):
+        """(value, feasible, good, upper estimate) and, with the dual bound, the (m, h, 3)
+        world forces of the attached contacts (H2's contacts, in index order)."""
+        out = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol))
         if not dual:
-            return jnp.zeros(states.shape[:1] + (1, 3))
+            return out
         lam = sol["lam"].reshape(states.shape[0], -1, 3)
-        if lam.shape[1] == h:  # solved on its attached contacts only
-            return lam
-        return jnp.take_along_axis(lam, _active_first(states, h)[:, :, None], axis=1)
+        if lam.shape[1] != h:  # solved on all its contacts: take the attached ones
+            lam = jnp.take_along_axis(lam, _active_first(states, h)[:, :, None], axis=1)
+        return out + (lam,)
 
     def solve(idx, taken):
-        """(value, feasible, good, upper estimate), each (n, chunk), and the forces of the
-        attached contacts (n, chunk, h, 3) of the taken slots."""
+        """:func:`outputs` of the taken slots, each (n, chunk, ...)."""
         if n == 1:
             states = jax.vmap(lambda i: gen(0, i))(jnp.where(taken[0], idx[0], 0))
             pre0 = take(pre, 0)
             states = jnp.where(taken[0][:, None], states, idle)
             sol = _solve_many(pre0, states, params)
-            return tuple(x[None] for x in (sol["value"], sol["feasible"], sol["good"],
-                                           _upper_estimate(sol), forces(sol, states)))
+            return tuple(x[None] for x in outputs(sol, states))
         size = n * chunk
         flat = taken.reshape(size)
         total = jnp.sum(flat)
@@ -466,8 +467,9 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
         dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
         flat_idx = idx.reshape(size)
-        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size),
-               jnp.zeros((size, h, 3)))
+        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size))
+        if dual:
+            out += (jnp.zeros((size, h, 3)),)
 
         def body(c):
             j, out = c
@@ -478,9 +480,8 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             states = jnp.where(ok[:, None], jax.vmap(gen)(g, flat_idx[src]), idle)
             sol = _solve_gathered(pre, g, states, params, n_active)
             dst = jnp.where(ok, src, size)
-            new = (sol["value"], sol["feasible"], sol["good"], _upper_estimate(sol),
-                   forces(sol, states))
-            out = tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
+            out = tuple(o.at[dst].set(x, mode="drop")
+                        for o, x in zip(out, outputs(sol, states)))
             return j + 1, out
 
         _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, body,
@@ -499,9 +500,11 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
             nu = jax.vmap(multiplier)(Gs, lam, pre.normals[at], pre.mu[at], pre.fmin[at],
                                       pre.fmax[at], pre.k[at])
             # warm started from the minimisers of the grasp's previous multiplier
-            psi, offset, f_new = jax.vmap(lambda *a: dual_bound_terms(*a[:-1], h, a[-1]))(
-                pre.G_blocks, pre.normals, pre.w, pre.mu, pre.fmin, pre.fmax, pre.k, nu,
-                c["f_dual"])
+            def terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, f0):
+                return dual_bound_terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, h, f0)
+
+            psi, offset, f_new = jax.vmap(terms)(pre.G_blocks, pre.normals, pre.w, pre.mu,
+                                                 pre.fmin, pre.fmax, pre.k, nu, c["f_dual"])
             return (jnp.where(renew[:, None], psi, c["psi"]),
                     jnp.where(renew, offset, c["offset"]),
                     jnp.where(renew[:, None, None], f_new, c["f_dual"]))
@@ -515,7 +518,7 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
     def body(c):
         idx, nb = c["idx"], c["n"]
         taken = slots[None, :] < nb[:, None]
-        value, feasible, good, upper, lam = solve(idx, taken)
+        value, feasible, good, upper, *lam = solve(idx, taken)
         v = jnp.where(taken, value, -jnp.inf)
         j = jnp.argmax(v, axis=1)  # the first of each grasp's best: the lowest index
         vj, ij = v[grasps, j], idx[grasps, j]
@@ -523,13 +526,13 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
         unconv = taken & feasible & ~good
         best_v = jnp.where(better, vj, c["best_v"])
         rounds = c["rounds"] + 1
+        terms = {}
         if dual:
-            psi, offset, f_dual = dual_terms(c, better & (vj > 0), ij, lam[grasps, j])
-        else:
-            psi, offset, f_dual = c["psi"], c["offset"], c["f_dual"]
-        nxt, n_nxt, cursor = fill(grasps, c["cursor"], v_limit(best_v), quota(rounds), psi,
-                                  offset)
-        return dict(psi=psi, offset=offset, f_dual=f_dual,
+            psi, offset, f_dual = dual_terms(c, better & (vj > 0), ij, lam[0][grasps, j])
+            terms = dict(psi=psi, offset=offset, f_dual=f_dual)
+        nxt, n_nxt, cursor = fill(grasps, c["cursor"], v_limit(best_v), quota(rounds),
+                                  terms.get("psi"), terms.get("offset"))
+        return dict(terms,
             idx=nxt, n=n_nxt, cursor=cursor, rounds=rounds, best_v=best_v,
             best_i=jnp.where(better, ij, c["best_i"]),
             n_solved=c["n_solved"] + nb,
@@ -541,15 +544,16 @@ def _search(pre, bounds, params, gen, span, chunk, prune, part, n_parts, band, f
 
     # rounds start small only while a grasp has no best value yet
     rounds = jnp.where(found["best_v"] > 0, 32, 0).astype(jnp.int64)
-    # no dual bound yet: -inf (the screen's own bound alone)
-    psi, offset = jnp.zeros((n, nc)), jnp.full((n,), -jnp.inf)
-    # the first multiplier's Newton solves start at the point of the least terms
-    f_dual = (pre.normals * (0.5 * (pre.fmin + pre.fmax))[..., None] if dual
-              else jnp.zeros((n, 1, 3)))
+    terms = {}
+    if dual:
+        # no dual bound yet: -inf (the screen's own bound alone); the first multiplier's
+        # Newton solves start at the point of the least terms
+        terms = dict(psi=jnp.zeros((n, nc)), offset=jnp.full((n,), -jnp.inf),
+                     f_dual=jax.vmap(least_terms_point)(pre.normals, pre.fmin, pre.fmax))
     idx, nb, cursor = fill(grasps, jnp.zeros(n, jnp.int64), v_limit(found["best_v"]),
-                           quota(rounds), psi, offset)
+                           quota(rounds), terms.get("psi"), terms.get("offset"))
     out = lax.while_loop(cond, body, dict(found, idx=idx, n=nb, cursor=cursor, rounds=rounds,
-                                          psi=psi, offset=offset, f_dual=f_dual))
+                                          **terms))
     return {k: out[k] for k in found}
 
 
