@@ -23,6 +23,8 @@ import numpy as np
 import jaxgrasp
 from jaxgrasp import Status, hands
 
+jaxgrasp.setup()
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from run import machine, write_report  # noqa: E402
 

@@ -74,6 +74,7 @@ def nc12_configs_per_s(repeats=3):
     import jaxgrasp
     from jaxgrasp import hands
 
+    jaxgrasp.setup()
     g = hands.paradigmatic().grasp(hands.reference_contacts(12))
     r = jaxgrasp.pgr(g, convention="syngrasp")
     jax.block_until_ready(r)

@@ -39,6 +39,8 @@ import numpy as np  # noqa: E402
 import jaxgrasp  # noqa: E402
 from jaxgrasp import hands  # noqa: E402
 
+jaxgrasp.setup()
+
 
 def machine() -> str:
     cpu = "unknown CPU"

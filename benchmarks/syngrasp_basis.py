@@ -33,6 +33,8 @@ from run import machine, write_report  # noqa: E402
 import jaxgrasp  # noqa: E402
 from jaxgrasp import hands  # noqa: E402
 
+jaxgrasp.setup()
+
 EPS = np.finfo(float).eps
 
 

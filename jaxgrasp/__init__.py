@@ -1,6 +1,5 @@
 """jaxgrasp: grasp robustness (PCR, PGR) of underactuated compliant hands in JAX."""
 
-from jaxgrasp import _config  # noqa: F401  (float64 and XLA flags first)
 from jaxgrasp._cache import enable_compilation_cache
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
@@ -18,6 +17,7 @@ from jaxgrasp._measures import (
 )
 from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
+from jaxgrasp._setup import setup
 from jaxgrasp._validate import validate
 from jaxgrasp import design, hands, measures, objects
 
@@ -46,5 +46,6 @@ __all__ = [
     "pgr",
     "pgr_smooth",
     "process_shard",
+    "setup",
     "validate",
 ]

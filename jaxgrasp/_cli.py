@@ -426,10 +426,11 @@ def main(argv=None) -> int:
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["demo"] + argv  # `jaxgrasp [demo options]` is `jaxgrasp demo [options]`
     args = build_parser().parse_args(argv)
-    # the command owns its process: later runs reuse its compiled programs
+    # the command owns its process: jaxgrasp's settings, and the compilation cache so that
+    # later runs reuse its compiled programs
     import jaxgrasp
 
-    jaxgrasp.enable_compilation_cache()
+    jaxgrasp.setup(compilation_cache=True)
     try:
         return args.func(args)
     except (ValueError, OSError) as err:  # bad options or files: a message, not a traceback

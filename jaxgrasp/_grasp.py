@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _config  # noqa: F401  (float64 before any array is made)
+from jaxgrasp._setup import require_float64
 
 
 @jax.tree_util.register_dataclass
@@ -130,10 +130,12 @@ def make_grasp(
 
     Example:
       >>> import numpy as np, jaxgrasp
+      >>> jaxgrasp.setup()
       >>> g = jaxgrasp.make_grasp(np.eye(3), -np.eye(3), np.eye(9), np.ones((9, 1)))
       >>> g.nc, g.nq, g.nz
       (3, 9, 1)
     """
+    require_float64()
     points = jnp.asarray(points)
     if points.ndim < 2 or points.shape[-1] != 3:
         raise ValueError(f"points: expected shape (..., nc, 3), got {tuple(points.shape)}")

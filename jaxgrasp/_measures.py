@@ -17,11 +17,11 @@ try:
 except ImportError:  # older JAX
     from jax.experimental.shard_map import shard_map
 
-from jaxgrasp import _config  # noqa: F401
 from jaxgrasp._cost import least_terms
 from jaxgrasp._dual import bound_of, dual_bound_terms, least_terms_point, multiplier
 from jaxgrasp._forces import maps_back, maps_front, state_tables
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
+from jaxgrasp._setup import require_float64
 from jaxgrasp._batching import blocked_map, split, take, unsplit
 from jaxgrasp._cache import stored_program
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
@@ -834,6 +834,7 @@ def _n_devices(devices):
 
 
 def _check_common(grasp, params, convention):
+    require_float64()
     if not isinstance(grasp, Grasp):
         raise TypeError(f"grasp: expected a jaxgrasp.Grasp, got {type(grasp).__name__}")
     if params is None:

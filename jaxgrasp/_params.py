@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _config  # noqa: F401
 
 
 #: what each parameter of the measures must satisfy, in words: the measures

@@ -49,7 +49,6 @@ import pathlib
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _config  # noqa: F401  (float64)
 from jaxgrasp._grasp import Grasp, make_grasp
 from jaxgrasp._io import atomic_path
 

@@ -34,7 +34,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _config  # noqa: F401  (float64 before any array is made)
 from jaxgrasp._grasp import Grasp, make_grasp
 
 try:

@@ -25,10 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import _config  # noqa: F401  (float64)
+from jaxgrasp._setup import require_float64
 
 
 def _vec(x, n: int, name: str) -> jax.Array:
+    require_float64()
     arr = jnp.asarray(x, jnp.float64)
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
@@ -36,6 +37,7 @@ def _vec(x, n: int, name: str) -> jax.Array:
 
 
 def _positive(x, name: str) -> jax.Array:
+    require_float64()
     arr = jnp.asarray(x, jnp.float64)
     if not isinstance(arr, jax.core.Tracer) and not np.all(np.asarray(arr) > 0):
         raise ValueError(f"{name}: expected positive values, got {np.asarray(arr)}")
@@ -43,6 +45,7 @@ def _positive(x, name: str) -> jax.Array:
 
 
 def _rotation(R) -> jax.Array:
+    require_float64()
     R = jnp.eye(3) if R is None else jnp.asarray(R, jnp.float64)
     if R.shape != (3, 3):
         raise ValueError(f"rotation: expected shape (3, 3), got {R.shape}")

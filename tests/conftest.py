@@ -1,4 +1,4 @@
-"""Shared fixtures: float64 on (jaxgrasp enables it at import), reference data, grasps.
+"""Shared fixtures: jaxgrasp.setup() (float64, the XLA flags), reference data, grasps.
 
 The reference data (``syngrasp_values``, ``grasp15_ref``) are read from tests/data/reference.json,
 the numbers the tests use from SynGrasp 2.2 for the paradigmatic hand of Pozzi, Malvezzi,
@@ -15,10 +15,10 @@ import tempfile
 import numpy as np
 import pytest
 
-import jaxgrasp  # noqa: F401  (float64 and the XLA flags)
+import jaxgrasp
 import jax
 
-jax.config.update("jax_enable_x64", True)
+jaxgrasp.setup()  # float64 and the XLA flags, before any array
 
 # the command-line tests run `jaxgrasp` in subprocesses, which enable the compilation cache:
 # one private cache for the test session, never the user's

@@ -61,6 +61,7 @@ _SCRIPT = textwrap.dedent("""
     import jaxgrasp
     from jaxgrasp._cache import count_compilations
 
+    jaxgrasp.setup()
     folder = jaxgrasp.enable_compilation_cache()
     with count_compilations() as seen:
         rng = np.random.default_rng(0)

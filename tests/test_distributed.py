@@ -25,6 +25,7 @@ jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processe
 import jax.numpy as jnp, numpy as np
 import jaxgrasp
 from jaxgrasp import hands
+jaxgrasp.setup()
 n = 7
 g = hands.paradigmatic().grasp(hands.reference_contacts(4))
 gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)

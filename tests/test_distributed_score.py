@@ -83,9 +83,9 @@ def small_db(tmp_path_factory):
 
 
 def test_import_then_initialize():
-    # `jaxgrasp score --coordinator ...` starts jax.distributed after importing jaxgrasp: the
-    # import must not start an XLA backend (e.g. by creating a device array)
-    code = ("import jaxgrasp, jax; jax.distributed.initialize("
+    # `jaxgrasp score --coordinator ...` starts jax.distributed after importing jaxgrasp and
+    # calling its setup: neither may start an XLA backend (e.g. by creating a device array)
+    code = ("import jaxgrasp, jax; jaxgrasp.setup(); jax.distributed.initialize("
             f"coordinator_address='localhost:{_free_port()}', num_processes=1, process_id=0); "
             "jax.distributed.shutdown()")
     r = subprocess.run([sys.executable, "-c", code], env=ENV, cwd=ROOT, capture_output=True,

@@ -19,6 +19,7 @@ _BIG_BATCH = r"""
 import jax, jax.numpy as jnp, numpy as np
 import jaxgrasp
 from jaxgrasp import hands
+jaxgrasp.setup()
 g = hands.paradigmatic().grasp(hands.reference_contacts(6))
 n = 4096
 gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
@@ -41,12 +42,6 @@ def test_large_vmapped_batch_does_not_hang():
                          timeout=600, env=env, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.startswith("ok")
-
-
-def test_xla_flags_are_set():
-    assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
-    assert "--xla_force_host_platform_device_count=" in os.environ["XLA_FLAGS"]
-    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="Linux only")

@@ -159,6 +159,7 @@ _DEVICES = r"""
 import jax, jax.numpy as jnp, numpy as np
 import jaxgrasp
 from jaxgrasp import hands
+jaxgrasp.setup()
 assert len(jax.local_devices()) == 2, jax.local_devices()
 h = hands.paradigmatic()
 g = h.grasp(hands.reference_contacts(5))

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp._grasp import Grasp, make_grasp
+from jaxgrasp._setup import require_float64
 
 REVOLUTE, PRISMATIC = "revolute", "prismatic"
 _KINDS = {"r": REVOLUTE, "revolute": REVOLUTE, "p": PRISMATIC, "prismatic": PRISMATIC}
@@ -153,6 +154,7 @@ class Finger:
           kinds: one kind for all joints, a string such as ``"RRPR"``, or a sequence.
           lower, upper: joint limits, scalars or (n,).
         """
+        require_float64()
         dh = jnp.asarray(dh, jnp.float64)
         if dh.ndim != 2 or dh.shape[1] != 4 or dh.shape[0] < 1:
             raise ValueError(f"dh: expected shape (n, 4) with n >= 1, got {dh.shape}")
@@ -182,6 +184,7 @@ class Finger:
             joint's origin, the last link from its joint to ``tip``.
           kinds, lower, upper: as in :meth:`from_dh`.
         """
+        require_float64()
         origins = jnp.asarray(origins, jnp.float64)
         if origins.ndim == 2 and origins.shape[1] == 3:
             origins = jax.vmap(lambda p: transform(None, p))(origins)
