@@ -167,7 +167,7 @@ def _check_score_options(args) -> None:
     """Every option that needs no database, before any file is touched (CLI words)."""
     import os
 
-    from jaxgrasp import _score
+    from jaxgrasp import scoring
 
     if args.dtype != "float64":
         raise ValueError(f"--dtype: {_FLOAT32}")
@@ -178,19 +178,19 @@ def _check_score_options(args) -> None:
     if args.devices is not None and args.devices < 1:
         raise ValueError(f"--devices: expected a positive number, got {args.devices}")
     try:
-        _score.check_params({k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")})
+        scoring.check_params({k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")})
     except ValueError as err:
         raise ValueError(f"--{err}") from None
     if not os.path.exists(args.db):
         raise FileNotFoundError(f"no such file: {args.db}")
-    _score.check_output(args.out, args.method, args.chunk, resume=args.resume,
+    scoring.check_output(args.out, args.method, args.chunk, resume=args.resume,
                         overwrite=args.overwrite)
 
 
 def _score(args) -> int:
     import os
 
-    from jaxgrasp import _distributed, _score
+    from jaxgrasp import _distributed, scoring
 
     _check_score_options(args)
     launch = _distributed.launch_options(args.distributed, args.coordinator,
@@ -200,19 +200,19 @@ def _score(args) -> int:
                    resume=args.resume, overwrite=args.overwrite, params=params,
                    devices=args.devices, lam=args.lam, progress=not args.quiet)
     if args.resume and not launch.distributed and not (
-            os.path.exists(args.out) or _score.checkpoint_path(args.out).exists()):
+            os.path.exists(args.out) or scoring.checkpoint_path(args.out).exists()):
         print(f"jaxgrasp: --resume: no earlier output {args.out}; starting a fresh run",
               file=sys.stderr)
     try:
         if not launch.distributed:
-            summary = _score.score(args.db, args.out, **options)
+            summary = scoring.score(args.db, args.out, **options)
         else:
             _distributed.initialize(launch)
             try:
-                summary = _score.score_distributed(args.db, args.out, **options)
+                summary = scoring.score_distributed(args.db, args.out, **options)
             finally:
                 _distributed.shutdown()
-    except _score.ScoreInterrupted as stop:
+    except scoring.ScoreInterrupted as stop:
         s = stop.summary
         print(f"jaxgrasp: interrupted: {s['scored_rows']} of {s['grasps']} grasps are "
               f"committed to {s.get('part', args.out)}; to score the rest, run the same "
@@ -227,9 +227,9 @@ def _score(args) -> int:
 
 
 def _merge(args) -> int:
-    from jaxgrasp import _score
+    from jaxgrasp import scoring
 
-    summary = _score.merge(args.out, overwrite=args.overwrite, keep_parts=args.keep_parts)
+    summary = scoring.merge(args.out, overwrite=args.overwrite, keep_parts=args.keep_parts)
     print(json.dumps(summary, allow_nan=False))
     bad = {k: v for k, v in summary["status"].items() if k not in ("CONVERGED", "INFEASIBLE")}
     return EXIT_UNCONVERGED if bad else EXIT_OK
@@ -403,12 +403,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cli_message(err) -> str:
     """The error in the command line's words."""
-    from jaxgrasp import _score
+    from jaxgrasp import scoring
 
-    if isinstance(err, _score.OutputExistsError):
+    if isinstance(err, scoring.OutputExistsError):
         return (f"out: {err.path} exists; pass --resume to continue it or --overwrite to "
                 "replace it")
-    if isinstance(err, _score.ResumeError):
+    if isinstance(err, scoring.ResumeError):
         return f"{err.reason}; pass --overwrite to score it again"
     return str(err)
 

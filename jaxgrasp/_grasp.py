@@ -201,9 +201,9 @@ def _check_values(leaves: dict, batch: tuple) -> None:
     members of a batch that fail (the measures flag them: status NONFINITE / INVALID)."""
     import warnings
 
-    from jaxgrasp._validate import _batch_reasons
+    from jaxgrasp._validate import batch_reasons
 
-    reasons = _batch_reasons(leaves, batch)
+    reasons = batch_reasons(leaves, batch)
     bad = np.flatnonzero(reasons.ravel() != "")
     if not bad.size:
         return

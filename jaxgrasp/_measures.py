@@ -723,7 +723,7 @@ def _flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
                              k=per(params.k))
     if contact_mask is None:
         return flat, fparams, batch, jnp.ones((n, nc), bool)
-    mask = _check_mask(contact_mask, batch, nc).reshape(n, nc)
+    mask = check_mask(contact_mask, batch, nc).reshape(n, nc)
     real = mask[:, :, None]
     stiff = jnp.broadcast_to(flat.contact_stiffness, (n, nc, 3))
     flat = flat.replace(
@@ -735,7 +735,9 @@ def _flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
     return flat, fparams, batch, mask
 
 
-def _check_mask(contact_mask, batch, nc):
+def check_mask(contact_mask, batch, nc):
+    """``contact_mask`` as a boolean array of shape ``batch + (nc,)`` (broadcast), or a
+    TypeError / ValueError naming it."""
     m = jnp.asarray(contact_mask)
     if m.dtype != jnp.bool_:
         raise TypeError(f"contact_mask: expected booleans (True = a real contact), got dtype "

@@ -21,7 +21,7 @@ SYMMETRY_RTOL = 1e-9
 ENGINE_RTOL = 1e-2
 
 
-def _batch_reasons(leaves: dict, batch: tuple) -> np.ndarray:
+def batch_reasons(leaves: dict, batch: tuple) -> np.ndarray:
     """Per grasp of ``batch``, the first problem found ("" if none); ``leaves`` are the
     grasp's arrays before broadcasting (their own batch axes broadcast to ``batch``)."""
     reasons = np.full(batch, "", dtype=object)
@@ -81,5 +81,5 @@ def validate(grasp) -> str | np.ndarray:
     leaves = {k: getattr(grasp, k) for k in ("points", "normals", "center", "J", "S",
                                              "contact_stiffness", "Kq", "Kz", "w")}
     batch = tuple(grasp.batch_shape)
-    reasons = _batch_reasons(leaves, batch)
+    reasons = batch_reasons(leaves, batch)
     return str(reasons.item()) if not batch else reasons

@@ -299,7 +299,7 @@ def optimize_contacts(
     vary = tuple(vary)
     if not vary or any(v not in ("t", "stiffness") for v in vary):
         raise ValueError(f"vary: expected a non-empty subset of ('t', 'stiffness'), got {vary!r}")
-    links = [hand._check_contact(c)[:2] for c in contacts]
+    links = [hand.parse_contact(c)[:2] for c in contacts]
     t0 = np.array([float(c[2]) for c in contacts])
     lo_t, hi_t = t_range
     if not 0.0 <= lo_t < hi_t <= 1.0 or not np.all((t0 > lo_t) & (t0 < hi_t)):

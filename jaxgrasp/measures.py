@@ -41,7 +41,7 @@ import numpy as np
 
 from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._measures import _check_mask
+from jaxgrasp._measures import check_mask
 
 __all__ = [
     "ferrari_canny",
@@ -64,7 +64,7 @@ def _check(grasp, contact_mask):
     batch = grasp.batch_shape
     if contact_mask is None:
         return jnp.ones(batch + (grasp.nc,), bool)
-    return _check_mask(contact_mask, batch, grasp.nc)
+    return check_mask(contact_mask, batch, grasp.nc)
 
 
 def _masked_G(points, center, mask):

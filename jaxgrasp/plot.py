@@ -27,7 +27,7 @@ def results_figure(results, out, labels=None):
       The path written.
     """
     plt = _pyplot()
-    from jaxgrasp._score import read_results
+    from jaxgrasp.scoring import read_results
 
     paths = [pathlib.Path(r) for r in results]
     if labels and len(labels) != len(paths):

@@ -18,7 +18,7 @@ import pytest
 h5py = pytest.importorskip("h5py")
 
 import jaxgrasp  # noqa: E402
-from jaxgrasp import _score, db, hands  # noqa: E402
+from jaxgrasp import db, hands, scoring  # noqa: E402
 
 
 def _cli(*args, timeout=600):
@@ -67,10 +67,10 @@ def test_layout_errors_name_the_dataset(tmp_path):
 @pytest.mark.timeout(600)
 def test_score_values_interruption_and_resume(example, tmp_path):
     d = db.read(example)
-    full = _score.score(example, tmp_path / "full.h5", method="exact", chunk=8,
+    full = scoring.score(example, tmp_path / "full.h5", method="exact", chunk=8,
                         progress=False)
     assert full["complete"] and full["status"] == {"CONVERGED": 40}
-    ref = _score.read_results(tmp_path / "full.h5")
+    ref = scoring.read_results(tmp_path / "full.h5")
     # against the direct, unpadded computation
     for i in (0, 7, 33):
         k = int(d.mask[i].sum())
@@ -82,18 +82,18 @@ def test_score_values_interruption_and_resume(example, tmp_path):
         assert "".join(map(str, ref["states"][i][:k])) == "".join(map(str, r.states.tolist()))
     # interrupted after 2 chunks, then resumed: the same rows, nothing scored twice
     part = tmp_path / "part.h5"
-    s1 = _score.score(example, part, method="exact", chunk=8, progress=False, stop_after=2)
+    s1 = scoring.score(example, part, method="exact", chunk=8, progress=False, stop_after=2)
     assert not s1["complete"] and s1["scored_rows"] == 16
-    s2 = _score.score(example, part, method="exact", chunk=8, progress=False, resume=True)
+    s2 = scoring.score(example, part, method="exact", chunk=8, progress=False, resume=True)
     assert s2["complete"] and s2["chunks_scored"] == 3
-    got = _score.read_results(part)
+    got = scoring.read_results(part)
     np.testing.assert_array_equal(got["index"], np.arange(40))
     np.testing.assert_array_equal(got["value"], ref["value"])
     np.testing.assert_array_equal(got["states"], ref["states"])
-    with pytest.raises(_score.ResumeError, match="another run"):
-        _score.score(example, part, method="h2", chunk=8, progress=False, resume=True)
-    with pytest.raises(_score.OutputExistsError, match="resume=True"):
-        _score.score(example, part, method="exact", chunk=8, progress=False)
+    with pytest.raises(scoring.ResumeError, match="another run"):
+        scoring.score(example, part, method="h2", chunk=8, progress=False, resume=True)
+    with pytest.raises(scoring.OutputExistsError, match="resume=True"):
+        scoring.score(example, part, method="exact", chunk=8, progress=False)
 
 
 def _wait_for_chunks(proc, out, n, timeout=600):
@@ -113,7 +113,7 @@ def _check_resumed(out, dbf, before, every):
     """The resumed PCR results of database ``dbf``: every row, the rows scored ``before`` the
     stop unchanged, and every ``every``-th row equal to the direct computation."""
     d = db.read(dbf)
-    resumed = _score.read_results(out)
+    resumed = scoring.read_results(out)
     np.testing.assert_array_equal(resumed["index"], np.arange(d.n))
     np.testing.assert_array_equal(resumed["value"][before["index"]], before["value"])
     rows = np.arange(0, d.n, every)
@@ -138,7 +138,7 @@ def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err, err
-    stopped = _score.read_results(out)
+    stopped = scoring.read_results(out)
     assert 3 * 8 <= len(stopped["index"]) < 1200 and len(stopped["index"]) % 8 == 0
     r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, env=env,
                        timeout=600)
@@ -170,7 +170,7 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
         time.sleep(0.02)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
-    killed = _score.read_results(out)  # still readable: the committed chunks
+    killed = scoring.read_results(out)  # still readable: the committed chunks
     n_killed = len(killed["index"])
     assert 3 * 8 <= n_killed < 3000 and np.all(np.isfinite(killed["value"]))
     r = _cli("score", big, "--out", out, "--method", "pcr", "--chunk", 8, "--resume", "--quiet")
@@ -181,15 +181,15 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
     r = _cli("score", big, "--out", csv, "--method", "pcr", "--chunk", 512, "--quiet")
     assert r.returncode == 0, r.stderr
     # other chunk size and device count: the same values to rounding
-    np.testing.assert_allclose(_score.read_results(csv)["value"], resumed["value"], rtol=1e-11)
+    np.testing.assert_allclose(scoring.read_results(csv)["value"], resumed["value"], rtol=1e-11)
     assert not (tmp_path / "pcr.csv.ckpt.h5").exists()
     if importlib.util.find_spec("pyarrow") is not None:
         pq = tmp_path / "pcr.parquet"
         r = _cli("score", big, "--out", pq, "--method", "pcr", "--chunk", 512, "--quiet")
         assert r.returncode == 0, r.stderr
-        got = _score.read_results(pq)
-        np.testing.assert_array_equal(got["value"], _score.read_results(csv)["value"])
-        assert got["states"][0] == _score.read_results(csv)["states"][0]
+        got = scoring.read_results(pq)
+        np.testing.assert_array_equal(got["value"], scoring.read_results(csv)["value"])
+        assert got["states"][0] == scoring.read_results(csv)["states"][0]
     r = _cli("plot", out, csv, "--labels", "h5", "csv", "--out", tmp_path / "fig.png")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "fig.png").stat().st_size > 10_000
@@ -306,7 +306,7 @@ def test_cli_words_status_names_and_real_states(example, tmp_path):
     for i, row in enumerate(rows):
         assert row["status_name"] == jaxgrasp.Status(int(row["status"])).name
         assert len(row["states"]) == int(d.mask[i].sum())  # no padding digits
-    h5 = _score.read_results(out)
+    h5 = scoring.read_results(out)
     np.testing.assert_array_equal(h5["states"] != 0, d.mask)  # 0: padding in the HDF5 file
 
 

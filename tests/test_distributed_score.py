@@ -18,7 +18,7 @@ import pytest
 
 h5py = pytest.importorskip("h5py")
 
-from jaxgrasp import _distributed, _score, db  # noqa: E402
+from jaxgrasp import _distributed, db, scoring  # noqa: E402
 from jaxgrasp._cli import main  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -102,7 +102,7 @@ def test_two_processes_killed_resumed_merged_equal_one(tmp_path):
     opts = ("score", path, "--out", out, "--method", "pcr", "--chunk", 4, "--quiet")
     port = _free_port()
     procs = [_start(i, port, *opts) for i in range(2)]
-    parts = [_score.part_path(out, i, 2) for i in range(2)]
+    parts = [scoring.part_path(out, i, 2) for i in range(2)]
     deadline = time.time() + 240
     while time.time() < deadline and all(p.poll() is None for p in procs):
         if _committed(parts[1])[0] >= 1:
@@ -114,7 +114,7 @@ def test_two_processes_killed_resumed_merged_equal_one(tmp_path):
     outs = _finish(procs, timeout=60)
     assert procs[1].returncode == -signal.SIGKILL, \
         f"process 1 ended before it was killed: {outs[1][1][-3000:]}"
-    killed = [_score.read_results(p) for p in parts]  # readable: the committed chunks
+    killed = [scoring.read_results(p) for p in parts]  # readable: the committed chunks
     done, total = _committed(parts[1])
     assert 1 <= done < total and not out.exists()
     np.testing.assert_array_equal(killed[1]["index"][:4], [304, 305, 306, 307])  # chunk 76 on
@@ -138,7 +138,7 @@ def test_two_processes_killed_resumed_merged_equal_one(tmp_path):
     r = _cli(*opts[:3], single, *opts[4:])
     assert r.returncode == 0, r.stderr
     _assert_same_file(out, single)
-    merged = _score.read_results(out)
+    merged = scoring.read_results(out)
     for k in killed:  # the rows committed before the kill kept their values
         np.testing.assert_array_equal(merged["value"][k["index"]], k["value"])
 
@@ -150,11 +150,11 @@ def test_merge_to_tables_and_refusals(small_db, tmp_path, capsys):
         return code, capsys.readouterr().err
     opts = dict(method="pcr", chunk=4, progress=False)
     single = tmp_path / "single.csv"
-    _score.score(small_db, single, **opts)
+    scoring.score(small_db, single, **opts)
     out = tmp_path / "res.csv"
     # 30 grasps, 8 chunks over 3 processes: 3, 3, 2 chunks, the last one padded
     for i in range(3):
-        s = _score.score_part(small_db, out, process_index=i, process_count=3, **opts)
+        s = scoring.score_part(small_db, out, process_index=i, process_count=3, **opts)
         assert s["complete"] and s["grasps"] == (12, 12, 6)[i]
     stale = tmp_path / "stale"
     stale.mkdir()
@@ -166,22 +166,22 @@ def test_merge_to_tables_and_refusals(small_db, tmp_path, capsys):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["res.csv", "single.csv", "stale"]
     many = tmp_path / "many.h5"  # more processes than chunks: the last ones get no rows
     for i in range(10):
-        _score.score_part(small_db, many, process_index=i, process_count=10, **opts)
+        scoring.score_part(small_db, many, process_index=i, process_count=10, **opts)
     assert merge(many)[0] == 0
-    np.testing.assert_array_equal(_score.read_results(many)["value"],
-                                  _score.read_results(single)["value"])
+    np.testing.assert_array_equal(scoring.read_results(many)["value"],
+                                  scoring.read_results(single)["value"])
     many.unlink()
     if importlib.util.find_spec("pyarrow") is not None:
         pq = tmp_path / "res.parquet"
         for p in stale.iterdir():
             shutil.copy(p, tmp_path / p.name.replace("res.csv", "res.parquet"))
         assert merge(pq)[0] == 0
-        got, want = _score.read_results(pq), _score.read_results(single)
+        got, want = scoring.read_results(pq), scoring.read_results(single)
         np.testing.assert_array_equal(got["value"], want["value"])
         np.testing.assert_array_equal(got["index"], np.arange(30))
 
     bad = stale / "res.csv"
-    part = [_score.part_path(bad, i, 3) for i in range(3)]
+    part = [scoring.part_path(bad, i, 3) for i in range(3)]
     code, err = merge(bad, "--keep-parts")  # the copies merge as well, and stay
     assert code == 0 and all(p.exists() for p in part), err
     code, err = merge(bad)

@@ -68,7 +68,7 @@ def close_on(hand: Hand, obj, contacts: Sequence, *, q_start=None, synergies=Non
         raise ValueError(f"q_start: expected shape ({hand.nq},), got {q_start.shape}")
     hand.check_limits(q_start, "q_start")
     S = None if synergies is None else hand.synergies_from(synergies)
-    checked = [hand._check_contact(c) for c in contacts]
+    checked = [hand.parse_contact(c) for c in contacts]
     lo, hi = hand.lower, hand.upper
 
     def posture(x):

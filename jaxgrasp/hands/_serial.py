@@ -384,9 +384,11 @@ class Hand:
             out.append(jnp.concatenate([starts, tip[None]], 0))
         return out
 
-    def _check_contact(self, c):
+    def parse_contact(self, c):
         """Normalise a contact: ``(finger, link, t)``, ``(finger, link, point)`` or
-        ``("palm", point)``; finger by 1-based index or name."""
+        ``("palm", point)``; finger by 1-based index or name. Raises a ``ValueError`` naming
+        ``contacts`` for anything else (the one contact parser of the hands, the design and
+        ``close_on``)."""
         if isinstance(c, (tuple, list)) and len(c) == 2 and c[0] == "palm":
             return ("palm", _shaped(c[1], (3,), "contacts: a palm point"))
         if not isinstance(c, (tuple, list)) or len(c) != 3:
@@ -422,7 +424,7 @@ class Hand:
         palm = self.palm_pose(q)
         frames = self.link_frames(q)
         pts = []
-        for c in (self._check_contact(c) for c in contacts):
+        for c in (self.parse_contact(c) for c in contacts):
             if c[0] == "palm":
                 pts.append(palm[:3, :3] @ c[1] + palm[:3, 3])
                 continue

@@ -119,8 +119,8 @@ def part_path(out, process_index: int, process_count: int) -> pathlib.Path:
     """The part file that process ``process_index`` of ``process_count`` writes for ``out``.
 
     Example:
-      >>> from jaxgrasp import _score
-      >>> _score.part_path("res.csv", 1, 4).name
+      >>> from jaxgrasp import scoring
+      >>> scoring.part_path("res.csv", 1, 4).name
       'res.csv.part-1-of-4.h5'
     """
     out = pathlib.Path(out)
