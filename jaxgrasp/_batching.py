@@ -8,8 +8,7 @@ from jax import lax
 
 #: problems per block of :func:`blocked_vmap`: the setup of a configuration (a 21 x 21
 #: elimination, QR, the basis of E) on a block of 64 stays in the L2 cache; vmapped over the
-#: whole chunk of 1024 it streams through memory (setup 24.8 -> 16.7 us per configuration,
-#: exact PGR nc = 12 on the 2-core CI machine)
+#: whole chunk of 1024 it streams through memory (measured in docs/performance.md)
 BLOCK = 64
 
 

@@ -63,9 +63,9 @@ def spd_solve_many_batched(A, B):
     the whole matrix per column, then back substitution, both as ``fori_loop`` s over the
     columns of whole-array operations (compiled once; an unrolled version took twice as long
     to compile and was no faster). The arrays are laid out batch last ((n, n, b)), so that
-    every update is a vector operation across the batch instead of across a row of 21:
-    6.9 -> 4.7 us per 21 x 21 system with 3 right-hand sides in blocks of 64 against the
-    same elimination vmapped batch first (2-core CI machine), transposes included.
+    every update is a vector operation across the batch instead of across a row of 21
+    (faster than the same elimination vmapped batch first, transposes included; measured in
+    docs/performance.md).
     """
     n = A.shape[-1]
     A = jnp.moveaxis(A, 0, -1)
