@@ -58,7 +58,7 @@ def summarise(name, r):
 def _unconverged(g, conv, nc, best):
     """Rows for every feasible configuration of ``g`` whose solve does not converge."""
     table = jaxgrasp.all_configurations(nc)
-    gb = jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (len(table),) + x.shape), g)
+    gb = g.broadcast(len(table))
     r = jaxgrasp.configuration_quality(gb, table, convention=conv)
     st = np.asarray(r.status)
     return [f"| reference nc={nc} ({conv}) | {''.join(map(str, table[i]))} | "

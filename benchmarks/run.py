@@ -95,7 +95,7 @@ def scipy_per_config(grasp, n_sample, seed=0, repeats=1):
         times.append((time.perf_counter() - t0) / n_sample)
     dt = statistics.median(times)
     ours = jaxgrasp.configuration_quality(
-        jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_sample,) + x.shape), grasp),
+        grasp.broadcast(n_sample),
         configs, convention="syngrasp")
     ours = np.asarray(ours.value)
     vals = np.asarray(vals)
@@ -161,7 +161,7 @@ def pcr_throughput(nc, sizes, repeats, out):
     g = hand.grasp(hands.reference_contacts(nc))
     rows = []
     for n in sizes:
-        gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+        gb = g.broadcast(n)
         scale = 1.0 + 0.01 * jnp.sin(jnp.arange(n, dtype=jnp.float64))
         gb = gb.replace(J=gb.J * scale[:, None, None])  # distinct problems
         r, t, tc = timed(lambda: jaxgrasp.pcr(gb), repeats)

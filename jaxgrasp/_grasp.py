@@ -67,6 +67,13 @@ class Grasp:
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
 
+    def broadcast(self, n: int) -> "Grasp":
+        """``n`` copies of this grasp as a batch: every field gets a leading axis of length n
+        (a broadcast view, no copy)."""
+        if isinstance(n, bool) or int(n) != n or n < 0:
+            raise ValueError(f"n: expected a non-negative integer, got {n!r}")
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (int(n),) + x.shape), self)
+
     def grasp_matrix(self) -> jax.Array:
         """The grasp matrix G: (..., 6, 3 nc), see :func:`grasp_matrix`."""
         return grasp_matrix(self.points, self.center)

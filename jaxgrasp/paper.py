@@ -84,7 +84,7 @@ def grasp_batch(nc: int, synergies: Sequence[int], hand=None):
     g = hand.grasp(hands.reference_contacts(nc), synergies=max(synergies))
     cols = np.arange(g.nz)
     S = np.stack([np.where(cols < n, np.asarray(g.S), 0.0) for n in synergies])
-    batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (len(synergies),) + x.shape), g)
+    batch = g.broadcast(len(synergies))
     return batch.replace(S=S)
 
 

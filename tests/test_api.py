@@ -29,6 +29,17 @@ def test_grasp_is_immutable(ref_grasps):
     assert float(g.w.sum()) == 0.0 and float(g2.w.sum()) == 6.0
 
 
+def test_broadcast_batches_every_field(ref_grasps):
+    g = ref_grasps[3]
+    b = g.broadcast(5)
+    assert b.batch_shape == (5,) and b.nc == g.nc
+    for name in ("points", "normals", "J", "S", "Kq", "Kz", "w", "contact_stiffness"):
+        got, one = np.asarray(getattr(b, name)), np.asarray(getattr(g, name))
+        assert got.shape == (5,) + one.shape and np.array_equal(got[3], one)
+    with pytest.raises(ValueError, match="n: expected"):
+        g.broadcast(-1)
+
+
 def _args(nc=3, nq=9, nz=2):
     rng = np.random.default_rng(0)
     return rng.normal(size=(nc, 3)), np.tile([0, 0, 1.0], (nc, 1)), rng.normal(size=(3 * nc, nq)), \

@@ -106,11 +106,9 @@ def test_fmin_close_to_fmax(g4):
 
 
 def test_deterministic_and_independent_of_the_batch(g4):
-    import jax
-
     a, b = jaxgrasp.pgr(g4), jaxgrasp.pgr(g4)
     assert float(a.value) == float(b.value) and np.array_equal(a.lam, b.lam)
-    batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (3,) + x.shape), g4)
+    batch = g4.broadcast(3)
     r = jaxgrasp.pgr(batch)
     assert np.all(np.asarray(r.value) == np.asarray(r.value)[0])  # lanes are independent
     np.testing.assert_allclose(r.value[0], a.value, rtol=1e-10)

@@ -28,7 +28,7 @@ from jaxgrasp import hands
 jaxgrasp.setup()
 n = 7
 g = hands.paradigmatic().grasp(hands.reference_contacts(4))
-gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+gb = g.broadcast(n)
 gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
 part = jax.tree_util.tree_map(lambda x: x[jaxgrasp.process_shard(n)], gb)
 np.save(out, np.asarray(jaxgrasp.pcr(part).value))
@@ -68,7 +68,7 @@ def test_two_processes_equal_one(tmp_path):
     got = np.concatenate([np.load(tmp_path / f"part{i}.npy") for i in range(2)])
     n = 7
     g = hands.paradigmatic().grasp(hands.reference_contacts(4))
-    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+    gb = g.broadcast(n)
     gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
     want = np.asarray(jaxgrasp.pcr(gb).value)
     np.testing.assert_allclose(got, want, rtol=1e-10)

@@ -12,7 +12,7 @@ import reference_impl as ref
 
 
 def _batch(g, n):
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+    return g.broadcast(n)
 
 
 def test_ill_conditioned_configuration(ref_grasps):

@@ -126,6 +126,6 @@ def test_large_batch_does_not_hang(hand):
     # 4096 grasps through the SVD-based measures (the batch size where jaxlib 0.10.2 was
     # seen to deadlock with LAPACK calls; blocked in lax.map blocks of 64)
     g = hand.grasp(hands.reference_contacts(4))
-    batch = jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (4096,) + x.shape), g)
+    batch = g.broadcast(4096)
     s = np.asarray(measures.force_manipulability(batch))
     assert s.shape == (4096, 3) and np.all(s == s[0])

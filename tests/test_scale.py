@@ -22,7 +22,7 @@ from jaxgrasp import hands
 jaxgrasp.setup()
 g = hands.paradigmatic().grasp(hands.reference_contacts(6))
 n = 4096
-gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+gb = g.broadcast(n)
 gb = gb.replace(J=gb.J * (1 + 0.01 * jnp.sin(jnp.arange(n, dtype=jnp.float64)))[:, None, None])
 r = jaxgrasp.pcr(gb, chunk=4096)
 assert np.all(np.asarray(r.status) == 0)
@@ -62,7 +62,7 @@ def test_a_compiled_search_maps_few_code_regions(hand):
 def test_chunked_equals_unchunked(hand):
     g = hand.grasp(hands.reference_contacts(4))
     n = 10
-    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+    gb = g.broadcast(n)
     gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
     a = jaxgrasp.pcr(gb, chunk=4)
     b = jaxgrasp.pcr(gb, chunk=16)

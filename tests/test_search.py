@@ -33,7 +33,7 @@ def test_pruning_is_exact_and_counts_are_true(ref_grasps, convention):
     np.testing.assert_allclose(float(pruned.value), float(full.value), rtol=1e-12)
     # every configuration, one by one
     st = _all_states(nc)
-    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(st),) + x.shape), g)
+    gb = g.broadcast(len(st))
     each = jaxgrasp.configuration_quality(gb, st, convention=convention)
     v = np.asarray(each.value)
     # two separate solves of the best configuration (the PGR solves it again, differentiably,
@@ -50,7 +50,7 @@ def test_pruning_is_exact_and_counts_are_true(ref_grasps, convention):
 def test_bound_is_below_every_optimum(ref_grasps):
     g = ref_grasps[5]
     st = _all_states(5)
-    gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(st),) + x.shape), g)
+    gb = g.broadcast(len(st))
     params = jaxgrasp.QualityParams(mu=0.5, fmin=0.5, fmax=20.0)
     each = jaxgrasp.configuration_quality(gb, st, params, convention="syngrasp")
     pre = _measures._prepare(g, _measures._flatten(g, params)[1].replace(
@@ -172,7 +172,7 @@ for method, conv in [("exact", "paper"), ("exact", "syngrasp"), ("h1", "syngrasp
         assert float(a.value) == float(b.value), (method, conv, float(a.value), float(b.value))
         assert int(a.status) == int(b.status) == 0
 n = 5
-gb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), g)
+gb = g.broadcast(n)
 gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
 a = jaxgrasp.pgr(gb, devices=1)
 b = jaxgrasp.pgr(gb, devices=2)
