@@ -777,9 +777,10 @@ class SimGrasps:
     def by_nc(self, held_only: bool = True) -> dict[int, tuple[np.ndarray, Grasp]]:
         """Group the grasps by number of contacts: ``{nc: (pose indices, batched Grasp)}``.
 
-        jaxgrasp's batched measures need one nc per batch, and padding a grasp with dummy
-        contacts would change its PGR, so poses are grouped, not padded; each group is one
-        batched call of :func:`jaxgrasp.pcr` / :func:`jaxgrasp.pgr`.
+        Each group is one batched call of :func:`jaxgrasp.pcr` / :func:`jaxgrasp.pgr` with
+        one compiled program per nc. Grasps of different nc can also share one call: pad them
+        to a common nc and pass ``contact_mask`` (the padded contacts then change nothing; see
+        :func:`jaxgrasp.pgr`), which is one program for all of them.
         """
         groups: dict[int, list[int]] = {}
         for k, (g, i) in enumerate(zip(self.grasps, self.info)):

@@ -33,6 +33,7 @@ import numpy as np
 
 import jaxgrasp
 from jaxgrasp import hands, measures
+from jaxgrasp._measures import METHODS as PGR_METHODS
 from jaxgrasp._newton import Status
 
 __all__ = ["PAPER_IV_B", "claims", "grasp_batch", "release_programs", "section_iv_b",
@@ -41,7 +42,7 @@ __all__ = ["PAPER_IV_B", "claims", "grasp_batch", "release_programs", "section_i
 #: Sec. IV-B of the paper, 3 synergies: nc -> (PGR_H2 with h = 3, PGR without heuristics)
 PAPER_IV_B = {9: (32.50, 49.65), 10: (32.78, 56.72), 12: (32.80, 64.64)}
 
-METHODS = ("pcr", "exact", "h1", "h2", "h2-4")
+METHODS = ("pcr",) + PGR_METHODS + ("h2-4",)
 
 
 def _method(m):

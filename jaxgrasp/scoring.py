@@ -30,8 +30,9 @@ import numpy as np
 
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._io import atomic_path
+from jaxgrasp._measures import METHODS as PGR_METHODS
 
-METHODS = ("pcr", "exact", "h1", "h2")
+METHODS = ("pcr",) + PGR_METHODS
 _PARAMS = ("mu", "fmin", "fmax")
 RESULT_FIELDS = ("value", "status", "states", "n_configurations", "n_solved")
 _SUFFIXES = (".h5", ".hdf5", ".csv", ".parquet")
