@@ -69,7 +69,7 @@ class Grasp:
 
     def broadcast(self, n: int) -> "Grasp":
         """``n`` copies of this grasp as a batch: every field gets a leading axis of length n
-        (a broadcast view, no copy)."""
+        (``jnp.broadcast_to``, so each field is a new array n times its size)."""
         if isinstance(n, bool) or int(n) != n or n < 0:
             raise ValueError(f"n: expected a non-negative integer, got {n!r}")
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (int(n),) + x.shape), self)
