@@ -3,23 +3,22 @@
 from jaxgrasp._cache import enable_compilation_cache
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
-from jaxgrasp._measures import (
+from jaxgrasp._prepare import stack
+from jaxgrasp._result import QualityResult, SmoothResult, Status
+from jaxgrasp._smooth import all_configurations
+from jaxgrasp.quality import (
     EXACT_NC_LIMIT,
     SMOOTH_NC_LIMIT,
-    QualityResult,
-    SmoothResult,
-    all_configurations,
     configuration_quality,
     internal_force_basis,
     pcr,
     pgr,
     pgr_smooth,
 )
-from jaxgrasp._newton import Status
 from jaxgrasp._params import QualityParams
 from jaxgrasp._setup import setup
 from jaxgrasp._validate import validate
-from jaxgrasp import design, hands, measures, objects
+from jaxgrasp import design, hands, measures, objects, quality
 
 __version__ = "0.1.0"
 
@@ -45,7 +44,9 @@ __all__ = [
     "pcr",
     "pgr",
     "pgr_smooth",
+    "quality",
     "process_shard",
     "setup",
+    "stack",
     "validate",
 ]

@@ -248,7 +248,7 @@ def stored_program(fn, args: tuple, **static):
     if compiled is not None:
         _loaded.move_to_end(name)
     else:
-        compiled = _read_program(folder / name)
+        compiled = _read_program(folder / name, f"jit({fn.__name__})")
         if compiled is None:
             with count_compilations() as seen:
                 compiled = fn.trace(*args, **static).lower().compile()
@@ -263,7 +263,7 @@ def stored_program(fn, args: tuple, **static):
     return compiled(*args)
 
 
-def _read_program(path: pathlib.Path):
+def _read_program(path: pathlib.Path, fun_name: str = ""):
     import jax
     import jax.monitoring as monitoring
     from jax.experimental import serialize_executable
@@ -279,7 +279,7 @@ def _read_program(path: pathlib.Path):
         with contextlib.suppress(OSError):
             path.unlink()
         return None
-    monitoring.record_event(_STORED_EVENT)
+    monitoring.record_event(_STORED_EVENT, fun_name=fun_name)
     return compiled
 
 
@@ -304,11 +304,14 @@ class Compilations:
       programs: programs JAX had to build (not in its in-memory cache).
       loaded: of those, read from the persistent cache instead of compiled.
       seconds: time spent building them (compiling or reading).
+      names: the name of each program built, compiled or read from a cache (e.g.
+        ``jit(pgr_enumerate)``).
     """
 
     programs: int = 0
     loaded: int = 0
     seconds: float = 0.0
+    names: list = dataclasses.field(default_factory=list)
 
     @property
     def compiled(self) -> int:
@@ -328,6 +331,7 @@ def count_compilations():
         if event == _PROGRAM_EVENT:
             seen.programs += 1
             seen.seconds += duration_secs
+            seen.names.append(str(kwargs.get("fun_name", "")))
 
     def on_event(event, **kwargs):
         if event == _HIT_EVENT:
@@ -335,6 +339,7 @@ def count_compilations():
         elif event == _STORED_EVENT:
             seen.programs += 1
             seen.loaded += 1
+            seen.names.append(str(kwargs.get("fun_name", "")))
 
     monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(on_event)

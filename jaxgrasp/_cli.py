@@ -10,11 +10,6 @@ import time
 EXIT_OK, EXIT_USAGE, EXIT_UNCONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 COMMANDS = ("demo", "score", "merge", "example-db", "plot", "bench")
 
-_FLOAT32 = ("float32 is refused: the barrier coefficients of V reach 1.5e12 (k = 1e-3) and "
-            "its Newton system spans 24 orders of magnitude, so float32 (7 digits) loses "
-            "every digit of the cost; jaxgrasp computes in float64 only")
-
-
 def _demo(args) -> int:
     import concurrent.futures
     import contextlib
@@ -169,8 +164,6 @@ def _check_score_options(args) -> None:
 
     from jaxgrasp import scoring
 
-    if args.dtype != "float64":
-        raise ValueError(f"--dtype: {_FLOAT32}")
     if args.chunk < 1:
         raise ValueError(f"--chunk: expected a positive number of grasps, got {args.chunk}")
     if args.h < 1:
@@ -273,10 +266,12 @@ def _bench(argv) -> int:
 
 
 def _add_params(p):
-    p.add_argument("--mu", type=float, default=0.8, help="friction coefficient (default 0.8)")
-    p.add_argument("--fmin", type=float, default=1.0, help="minimum normal force (default 1)")
-    p.add_argument("--fmax", type=float, default=30.0, help="maximum force (default 30)")
-    p.add_argument("--k", type=float, default=1e-3, help="barrier margin (default 1e-3)")
+    from jaxgrasp._params import DEFAULTS
+
+    for name, what in (("mu", "friction coefficient"), ("fmin", "minimum normal force"),
+                       ("fmax", "maximum force"), ("k", "barrier margin")):
+        p.add_argument(f"--{name}", type=float, default=DEFAULTS[name],
+                       help=f"{what} (default {DEFAULTS[name]:g})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -305,10 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--synergies", type=int, default=3, help="number of Santello synergies")
     demo.add_argument("--h", type=int, default=3, help="attached contacts of H2")
     demo.add_argument("--eta", type=float, default=1.0, help="H1 margin, degrees")
-    demo.add_argument("--mu", type=float, default=0.8)
-    demo.add_argument("--fmin", type=float, default=1.0)
-    demo.add_argument("--fmax", type=float, default=30.0)
-    demo.add_argument("--k", type=float, default=1e-3, help="barrier margin")
+    _add_params(demo)
     demo.add_argument("--json", action="store_true",
                       help="print JSON instead of a table (strict: a NaN value is null)")
     demo.add_argument("--figure", default=None, metavar="PATH",
@@ -340,8 +332,6 @@ def build_parser() -> argparse.ArgumentParser:
                          "130); without an earlier output, a fresh run")
     sc.add_argument("--overwrite", action="store_true", help="replace an existing output")
     sc.add_argument("--devices", type=int, default=None, help="local devices (default all)")
-    sc.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                    help="float64 only: float32 is refused (the barrier reaches 1.5e12)")
     sc.add_argument("--lam", action="store_true", help="also store the contact forces")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
     from jaxgrasp._distributed import DISTRIBUTED_MODES

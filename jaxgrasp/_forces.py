@@ -18,6 +18,9 @@ No LAPACK routine is called (see ``_linalg``).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 from jaxgrasp._linalg import safe_sqrt, thin_qr
@@ -101,9 +104,23 @@ def _pivoted_basis(M, tol_of):
     return jnp.stack(qs, 1) * keep[None, :], keep
 
 
+class Front(NamedTuple):
+    """What :func:`maps_back` needs of :func:`maps_front` besides the solution of its
+    system."""
+
+    sk: jax.Array  # (3 nc,) square roots of the components' stiffness
+    n_comp: jax.Array  # force components in use
+    Q: jax.Array  # (3 nc, 6) orthonormal basis of range(K^(1/2) G_C^T)
+    P: jax.Array  # (6, nq) Q^T K^(1/2) J_C
+    W: jax.Array | None  # (3 nc, nq) (I - Q Q^T) K^(1/2) J_C, None when formed from tables
+    f0: jax.Array  # (3 nc,) particular reduced force
+    feasible: jax.Array  # rank 6
+    contact: tuple | None  # (W Kq^-1, S) when solved in contact space
+
+
 def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
                contact_space=None):
-    """The maps of a configuration up to its linear system: ``(A, rhs, ctx)``.
+    """The maps of a configuration up to its linear system: ``(A, rhs, front)``.
 
     The maps need ``N = W X S`` with ``X S = (Kq + W^T W)^-1 Kq S``. In joint space ``A``
     (nq, nq) = ``Kq + W^T W`` and ``rhs`` = ``Kq S``, the solution is ``X S``. With
@@ -111,7 +128,7 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
     components than the hand has joints, e.g. H2's sub-problems) Woodbury's identity gives
     ``W X S = (I + C)^-1 W S`` with ``C = W Kq^-1 W^T``: ``A`` (3 nc, 3 nc) = ``I + C``,
     ``rhs`` = ``W S`` and the solution is ``N`` itself. :func:`maps_back` finishes the maps
-    from ``ctx`` and the solution. The two halves are split so that a block of
+    from ``front`` (a :class:`Front`) and the solution. The two halves are split so that a block of
     configurations can solve its systems together
     (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
 
@@ -173,17 +190,17 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
     if contact_space is None:
         Uq = W.T @ W if tables is None else JKJ - P.T @ P  # W^T W
         Uq = 0.5 * (Uq + Uq.T)
-        return Uq + Kq, KqS, (sk, n_comp, Q, P, W, f0, feasible, None)
+        return Uq + Kq, KqS, Front(sk, n_comp, Q, P, W, f0, feasible, None)
     Kinv, S = contact_space
     WK = W @ Kinv  # (3nc, nq)
     C = WK @ W.T
     C = 0.5 * (C + C.T)
     return (jnp.eye(3 * nc, dtype=C.dtype) + C, W @ S,
-            (sk, n_comp, Q, P, W, f0, feasible, (WK, S)))
+            Front(sk, n_comp, Q, P, W, f0, feasible, (WK, S)))
 
 
-def maps_back(ctx, X, J_blocks, B, rank_rtol):
-    """The maps of a configuration from :func:`maps_front`'s ``ctx`` and the solution X of
+def maps_back(front: Front, X, J_blocks, B, rank_rtol):
+    """The maps of a configuration from :func:`maps_front`'s ``front`` and the solution X of
     its system (``X S`` (nq, nz) in joint space, ``N`` (3 nc, nz) in contact space).
 
     Returns:
@@ -193,7 +210,7 @@ def maps_back(ctx, X, J_blocks, B, rank_rtol):
       ycols: (nz,) bool, which columns of E are used.
       feasible: bool scalar.
     """
-    sk, n_comp, Q, P, W, f0, feasible, contact = ctx
+    sk, n_comp, Q, P, W, f0, feasible, contact = front
     nc = B.shape[0]
     nz = X.shape[1]
     # N = (I - Q Q^T) K^(1/2) J_C X S. Formed as a difference it cancels most of

@@ -9,7 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
+#: the default friction, force limits and barrier margin (SynGrasp 2.2's): QualityParams,
+#: ``jaxgrasp score`` and the command line take them from here
+DEFAULTS = dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3)
 
 #: what each parameter of the measures must satisfy, in words: the measures
 #: (``params.<name>``) and ``jaxgrasp score`` (its options, a database's columns) check these
@@ -44,10 +46,10 @@ class QualityParams:
       max_steps: Newton step bound.
     """
 
-    mu: jax.Array = 0.8
-    fmin: jax.Array = 1.0
-    fmax: jax.Array = 30.0
-    k: jax.Array = 1e-3
+    mu: jax.Array = DEFAULTS["mu"]
+    fmin: jax.Array = DEFAULTS["fmin"]
+    fmax: jax.Array = DEFAULTS["fmax"]
+    k: jax.Array = DEFAULTS["k"]
     rank_rtol: float = dataclasses.field(default=1e-9, metadata=dict(static=True))
     newton_rtol: float = dataclasses.field(default=1e-12, metadata=dict(static=True))
     max_steps: int = dataclasses.field(default=100, metadata=dict(static=True))

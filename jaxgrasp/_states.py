@@ -94,3 +94,23 @@ def h2_configurations(nc: int, h: int) -> np.ndarray:
     for r, subset in enumerate(itertools.combinations(range(nc), h)):
         rows[r, list(subset)] = ATTACHED
     return rows
+
+
+def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
+    """Contacts that H1 leaves free; the others are fixed sliding (Pozzi et al. 2017, III-C).
+
+    A contact is fixed sliding when its PCR force ``lam_i`` makes an angle beta with the
+    normal such that ``phi - beta < eta`` (phi = atan mu: within eta of the friction-cone
+    boundary); SynGrasp 2.2 also fixes ``beta < eta``. A zero force leaves the contact free.
+
+    Args:
+      lam: (..., nc, 3) PCR forces. normals: (..., nc, 3). mu: broadcastable to (..., nc).
+    """
+    norm = jnp.linalg.norm(lam, axis=-1)
+    cosb = jnp.sum(lam * normals, -1) / jnp.where(norm > 0, norm, 1.0)
+    beta = jnp.degrees(jnp.arccos(jnp.clip(cosb, -1.0, 1.0)))
+    phi = jnp.degrees(jnp.arctan(mu))
+    sliding = (phi - beta < eta_deg) & (norm > 0)
+    if convention == "syngrasp":
+        sliding = sliding | ((beta < eta_deg) & (norm > 0))
+    return ~sliding

@@ -49,7 +49,9 @@ import pathlib
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import objects
 from jaxgrasp._grasp import Grasp, make_grasp
+from jaxgrasp._prepare import fill_padding, stack
 from jaxgrasp._io import atomic_path
 
 FORMAT, VERSION = "jaxgrasp-db", 1
@@ -90,11 +92,8 @@ def _kinematics(arrays: dict, attrs: dict, where: str) -> None:
     if "S" not in arrays:
         arrays["S"] = np.asarray(hand.synergy_matrix(int(attrs.get("synergies", 3))))
     if "normals" not in arrays:
-        w = arrays["mask"][..., None].astype(np.float64)
-        center = arrays.get("center", np.sum(pts * w, 1) / np.maximum(w.sum(1), 1.0))
-        d = center[:, None, :] - pts
-        norm = np.linalg.norm(d, axis=-1, keepdims=True)
-        arrays["normals"] = np.where(norm > 0, d / np.where(norm > 0, norm, 1.0), [0, 0, 1.0])
+        _, normals = objects.centroid_normals(pts, arrays.get("center"), arrays["mask"])
+        arrays["normals"] = np.asarray(normals)
 _PARAMS = ("mu", "fmin", "fmax")
 
 
@@ -140,11 +139,8 @@ class GraspDB:
         shared = lambda name, nd: (a[name] if a[name].ndim == nd else a[name][rows])  # noqa: E731
         points, mask = pick("points"), pick("mask")
         m = len(points)
-        if "center" in a:
-            center = pick("center")
-        else:
-            w = mask[..., None].astype(np.float64)
-            center = np.sum(points * w, 1) / np.maximum(w.sum(1), 1.0)
+        center = pick("center") if "center" in a else objects.centroid_normals(
+            points, mask=mask)[0]
         nq, nz = self.nq, self.nz
         S = np.broadcast_to(shared("S", 2), (m, nq, nz))
         kw = {}
@@ -156,13 +152,12 @@ class GraspDB:
             kw["contact_stiffness"] = pick("contact_stiffness")
         if "w" in a:
             kw["w"] = pick("w")
-        # padding may hold anything: give it harmless values before the checks of make_grasp
-        pad = ~mask[..., None]
-        normals = np.where(pad, [0.0, 0.0, 1.0], pick("normals"))
-        points = np.where(pad, 0.0, points)
-        J = np.where(np.repeat(pad[..., 0], 3, axis=-1)[..., None], 0.0, pick("J"))
-        if "contact_stiffness" in kw:
-            kw["contact_stiffness"] = np.where(pad, 1.0, kw["contact_stiffness"])
+        # padding may hold anything: give it the engine's stand-in values before the checks
+        # of make_grasp
+        points, normals, J, stiff = fill_padding(mask, points, pick("normals"), pick("J"),
+                                                 center, kw.get("contact_stiffness"))
+        if stiff is not None:
+            kw["contact_stiffness"] = stiff
         return make_grasp(points, normals, J, S, center=center, **kw)
 
     def params(self, rows=slice(None)) -> dict:
@@ -281,30 +276,10 @@ def write(path, arrays: dict, **attrs) -> pathlib.Path:
 def from_grasps(grasps, object_ids=None, nc: int | None = None) -> dict:
     """Arrays of the layout from a list of (unbatched) Grasps of any contact counts, padded to
     ``nc`` (default the largest). All grasps need the same nq and nz."""
-    grasps = list(grasps)
-    if not grasps:
-        raise ValueError("grasps: expected at least one Grasp")
-    nc = max(g.nc for g in grasps) if nc is None else int(nc)
-    nq, nz = grasps[0].nq, grasps[0].nz
-    n = len(grasps)
-    out = dict(points=np.zeros((n, nc, 3)), normals=np.tile([0.0, 0.0, 1.0], (n, nc, 1)),
-               mask=np.zeros((n, nc), bool), J=np.zeros((n, 3 * nc, nq)),
-               S=np.zeros((n, nq, nz)), center=np.zeros((n, 3)),
-               contact_stiffness=np.ones((n, nc, 3)), Kq=np.zeros((n, nq, nq)),
-               Kz=np.zeros((n, nz, nz)), w=np.zeros((n, 6)))
-    for i, g in enumerate(grasps):
-        if g.batch_shape or g.nq != nq or g.nz != nz or g.nc > nc:
-            raise ValueError(f"grasps[{i}]: expected an unbatched grasp with nq={nq}, nz={nz} "
-                             f"and nc <= {nc}")
-        k = g.nc
-        out["points"][i, :k] = np.asarray(g.points)
-        out["normals"][i, :k] = np.asarray(g.normals)
-        out["mask"][i, :k] = True
-        out["J"][i, :3 * k] = np.asarray(g.J)
-        out["S"][i] = np.asarray(g.S)
-        out["center"][i] = np.asarray(g.center)
-        out["contact_stiffness"][i, :k] = np.asarray(g.contact_stiffness)
-        out["Kq"][i], out["Kz"][i], out["w"][i] = np.asarray(g.Kq), np.asarray(g.Kz), np.asarray(g.w)
+    g, mask = stack(grasps, nc)
+    out = {name: np.asarray(getattr(g, name)) for name in (
+        "points", "normals", "J", "S", "center", "contact_stiffness", "Kq", "Kz", "w")}
+    out["mask"] = np.asarray(mask)
     if object_ids is not None:
         out["object_id"] = np.asarray([str(x) for x in object_ids])
     return out
@@ -326,9 +301,8 @@ def example_db(path, n: int = 1000, *, nc_range=(3, 6), synergies: int = 3, seed
     q = jnp.asarray(hand.q0)
     S = np.asarray(hand.synergy_matrix(synergies))
     nc_max = nc_range[1]
-    out = dict(points=np.zeros((n, nc_max, 3)), normals=np.tile([0.0, 0.0, 1.0], (n, nc_max, 1)),
-               mask=np.zeros((n, nc_max), bool), J=np.zeros((n, 3 * nc_max, hand.nq)),
-               center=np.zeros((n, 3)))
+    out = dict(points=np.zeros((n, nc_max, 3)), mask=np.zeros((n, nc_max), bool),
+               J=np.zeros((n, 3 * nc_max, hand.nq)))
     # a contact point is affine in t along its link, and so is its Jacobian: interpolate
     # between the two ends of every link (two kinematics calls in all)
     ends = [np.asarray(hand.contact_points(q, [(f, l, t) for f, l in links])) for t in (0.0, 1.0)]
@@ -341,14 +315,12 @@ def example_db(path, n: int = 1000, *, nc_range=(3, 6), synergies: int = 3, seed
         t = rng.uniform(0.2, 0.8, size=k)[:, None]
         pts = ends[0][pick] + t * (ends[1][pick] - ends[0][pick])
         J = jac[0][pick] + t[:, :, None] * (jac[1][pick] - jac[0][pick])
-        c = pts.mean(0)
-        d = c - pts
         out["points"][i, :k] = pts
-        out["normals"][i, :k] = d / np.linalg.norm(d, axis=1, keepdims=True)
         out["mask"][i, :k] = True
         out["J"][i, :3 * k] = J.reshape(3 * k, hand.nq)
-        out["center"][i] = c
         ids.append(f"random-{k}c")
+    center, normals = objects.centroid_normals(out["points"], mask=out["mask"])
+    out["center"], out["normals"] = np.asarray(center), np.asarray(normals)
     out["S"] = S
     out["object_id"] = np.array(ids)
     return write(path, out, source=f"jaxgrasp example_db(n={n}, seed={seed})",

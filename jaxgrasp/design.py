@@ -24,7 +24,7 @@ import optax
 
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._linalg import thin_qr
-from jaxgrasp._measures import pcr, pgr, pgr_smooth
+from jaxgrasp.quality import pcr, pgr, pgr_smooth
 from jaxgrasp._params import QualityParams
 
 OBJECTIVES = ("pcr", "pgr_h2", "pgr_smooth")

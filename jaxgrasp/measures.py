@@ -41,7 +41,7 @@ import numpy as np
 
 from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
-from jaxgrasp._measures import check_mask
+from jaxgrasp._checks import check_mask
 
 __all__ = [
     "ferrari_canny",

@@ -236,10 +236,24 @@ def inward_normals(obj, points) -> jax.Array:
     return -g / jnp.where(norm > 0, norm, 1.0) + 0.0  # + 0.0: no negative zeros
 
 
-def centroid_normals(points, center=None) -> tuple[jax.Array, jax.Array]:
-    """SynGrasp's default object: (centre, normals) with the centre the mean of the points
-    (or ``center``) and each normal pointing from its contact towards it."""
+def centroid_normals(points, center=None, mask=None) -> tuple[jax.Array, jax.Array]:
+    """SynGrasp's default object: ``(centre, normals)``, the centre the mean of the contact
+    points (or ``center``) and each normal pointing from its contact towards it.
+
+    The one rule for the default normals (``Hand.grasp``, the databases). Args:
+      points: (..., nc, 3). center: optional (..., 3).
+      mask: optional (..., nc) bools, False for padding: the mean is over the real contacts
+        only. A contact at the centre itself (and padding) gets the normal (0, 0, 1).
+    """
     pts = jnp.asarray(points, jnp.float64)
-    c = jnp.mean(pts, axis=-2) if center is None else jnp.asarray(center, jnp.float64)
+    if center is not None:
+        c = jnp.asarray(center, jnp.float64)
+    elif mask is None:
+        c = jnp.mean(pts, axis=-2)
+    else:
+        w = jnp.asarray(mask)[..., None].astype(jnp.float64)
+        c = jnp.sum(pts * w, axis=-2) / jnp.maximum(jnp.sum(w, axis=-2), 1.0)
     d = c[..., None, :] - pts
-    return c, d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    norm = jnp.linalg.norm(d, axis=-1, keepdims=True)
+    ok = norm > 0 if mask is None else (norm > 0) & jnp.asarray(mask)[..., None]
+    return c, jnp.where(ok, d / jnp.where(ok, norm, 1.0), jnp.array([0.0, 0.0, 1.0]))

@@ -33,8 +33,8 @@ import numpy as np
 
 import jaxgrasp
 from jaxgrasp import hands, measures
-from jaxgrasp._measures import METHODS as PGR_METHODS
-from jaxgrasp._newton import Status
+from jaxgrasp.quality import METHODS as PGR_METHODS
+from jaxgrasp._result import Status
 
 __all__ = ["PAPER_IV_B", "claims", "grasp_batch", "release_programs", "section_iv_b",
            "sigma_min_table", "sweep"]

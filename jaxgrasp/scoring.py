@@ -30,7 +30,8 @@ import numpy as np
 
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._io import atomic_path
-from jaxgrasp._measures import METHODS as PGR_METHODS
+from jaxgrasp._params import DEFAULTS
+from jaxgrasp.quality import METHODS as PGR_METHODS
 
 METHODS = ("pcr",) + PGR_METHODS
 _PARAMS = ("mu", "fmin", "fmax")
@@ -216,7 +217,7 @@ def _pyarrow():
 
 
 def _status_name(code) -> str:
-    from jaxgrasp._newton import Status
+    from jaxgrasp._result import Status
 
     return Status(int(code)).name
 
@@ -347,7 +348,7 @@ def _job(db_path, method, h, convention, chunk, params, lam) -> _Job:
                          "here; use h1 or h2")
     if method == "h2" and not 1 <= h <= data.nc:
         raise ValueError(f"h: expected an integer in [1, nc={data.nc}], got {h}")
-    defaults = {**dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3), **(params or {})}
+    defaults = {**DEFAULTS, **(params or {})}
     check_params(defaults)
     stored = data.params()
     if stored:
@@ -385,7 +386,7 @@ class _Scored:
     interrupted: bool = False  # stopped by Ctrl-C at a chunk boundary
 
 
-def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _Scored:
+def _score_chunks(path, job, *, start, devices, progress, desc) -> _Scored:
     """Score the uncommitted chunks of results file ``path``, whose rows are the database
     rows ``start, start + 1, ...`` in chunks of ``job.chunk`` (``start`` is a multiple of it
     unless the file has no rows, so the chunks are those of one process scoring everything)."""
@@ -450,8 +451,6 @@ def _score_chunks(path, job, *, start, devices, progress, stop_after, desc) -> _
             if bar is not None:
                 bar.update(m)
 
-        if stop_after is not None:
-            todo = todo[:stop_after]
         # the next chunk is read and started before the previous one is written, so that the
         # host's work overlaps the devices'; chunks are still committed one by one, in order.
         # Ctrl-C (SIGINT) stops after the chunk being committed: the chunk started meanwhile
@@ -508,7 +507,7 @@ def _interrupt_at_chunk_boundary():
 
 
 def _status_counts(status) -> dict:
-    from jaxgrasp._newton import Status
+    from jaxgrasp._result import Status
 
     status = np.asarray(status)
     return {Status(int(s)).name: int(np.sum(status == s)) for s in np.unique(status) if s >= 0}
@@ -539,7 +538,7 @@ def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathli
 
 def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = "paper",
           chunk: int = 1024, resume: bool = False, overwrite: bool = False, params=None,
-          devices=None, lam: bool = False, progress: bool = True, stop_after=None) -> dict:
+          devices=None, lam: bool = False, progress: bool = True) -> dict:
     """Score every grasp of a database; see the module doc for the output.
 
     Args:
@@ -553,7 +552,6 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
       params: dict of mu / fmin / fmax / k defaults (per-grasp values of the database win).
       devices: local devices to use (default all). lam: also store the contact forces.
       progress: show a progress bar (grasps/s, ETA) on stderr.
-      stop_after: stop after this many chunks (tests of resumption).
 
     Returns:
       A summary dict: grasps, rows scored (all runs), chunks scored now, complete, seconds,
@@ -572,7 +570,6 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
     _open(ckpt, job, resume, slice(0, job.n))
     t_start = time.perf_counter()
     done = _score_chunks(ckpt, job, start=0, devices=devices, progress=progress,
-                         stop_after=stop_after,
                          desc=f"{method} {pathlib.Path(db_path).name}")
     seconds = time.perf_counter() - t_start
     if table and done.complete:
@@ -599,7 +596,7 @@ def _finished(out, job) -> bool:
 def score_part(db_path, out, *, process_index: int, process_count: int, method: str = "exact",
                h: int = 3, convention: str = "paper", chunk: int = 1024, resume: bool = False,
                overwrite: bool = False, params=None, devices=None, lam: bool = False,
-               progress: bool = True, stop_after=None) -> dict:
+               progress: bool = True) -> dict:
     """Score one process's block of a database into its part file of ``out``.
 
     The block is ``process_shard(n_chunks, process_index, process_count)`` of the chunks of
@@ -641,7 +638,6 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
     _open(path, job, resume, rows, part)
     t_start = time.perf_counter()
     done = _score_chunks(path, job, start=rows.start, devices=devices, progress=progress,
-                         stop_after=stop_after,
                          desc=f"{method} {pathlib.Path(db_path).name} "
                               f"[{process_index}/{process_count}]")
     summary = {**_summary(job, done, time.perf_counter() - t_start), "part": str(path),

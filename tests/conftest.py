@@ -1,4 +1,5 @@
-"""Shared fixtures: jaxgrasp.setup() (float64, the XLA flags), reference data, grasps.
+"""Shared fixtures: jaxgrasp.setup() (float64, the XLA flags, the compilation cache), reference
+data, grasps.
 
 The reference data (``syngrasp_values``, ``grasp15_ref``) are read from tests/data/reference.json,
 the numbers the tests use from SynGrasp 2.2 for the paradigmatic hand of Pozzi, Malvezzi,
@@ -18,11 +19,14 @@ import pytest
 import jaxgrasp
 import jax
 
-jaxgrasp.setup()  # float64 and the XLA flags, before any array
-
-# the command-line tests run `jaxgrasp` in subprocesses, which enable the compilation cache:
-# one private cache for the test session, never the user's
-os.environ.setdefault("JAXGRASP_CACHE_DIR", tempfile.mkdtemp(prefix="jaxgrasp-test-cache-"))
+# one compilation cache for the test run, never the user's: this process, the other workers
+# of a parallel run (pytest-xdist names the run) and the `jaxgrasp` subprocesses share it, so
+# a program compiled once is read back everywhere else (after jax.clear_caches() too)
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+os.environ.setdefault("JAXGRASP_CACHE_DIR", os.path.join(
+    tempfile.gettempdir(), f"jaxgrasp-test-cache-{_RUN}") if _RUN else
+    tempfile.mkdtemp(prefix="jaxgrasp-test-cache-"))
+jaxgrasp.setup(compilation_cache=True)  # float64 and the XLA flags, before any array
 
 REFERENCE = pathlib.Path(__file__).resolve().parent / "data" / "reference.json"
 

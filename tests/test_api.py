@@ -11,7 +11,7 @@ PUBLIC = [
     "design", "enable_compilation_cache", "grasp_matrix", "hands", "internal_force_basis",
     "make_grasp", "measures", "objects",
     "pcr", "pgr",
-    "pgr_smooth", "process_shard", "setup", "validate",
+    "pgr_smooth", "process_shard", "quality", "setup", "stack", "validate",
 ]
 
 

@@ -65,7 +65,7 @@ def test_layout_errors_name_the_dataset(tmp_path):
 
 
 @pytest.mark.timeout(600)
-def test_score_values_interruption_and_resume(example, tmp_path):
+def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
     d = db.read(example)
     full = scoring.score(example, tmp_path / "full.h5", method="exact", chunk=8,
                         progress=False)
@@ -80,9 +80,23 @@ def test_score_values_interruption_and_resume(example, tmp_path):
         r = jaxgrasp.pgr(g)
         np.testing.assert_allclose(ref["value"][i], r.value, rtol=1e-10)
         assert "".join(map(str, ref["states"][i][:k])) == "".join(map(str, r.states.tolist()))
-    # interrupted after 2 chunks, then resumed: the same rows, nothing scored twice
+    # Ctrl-C while the third chunk starts: the two chunks before it are committed, the third
+    # is dropped; then resumed: the same rows, nothing scored twice
     part = tmp_path / "part.h5"
-    s1 = scoring.score(example, part, method="exact", chunk=8, progress=False, stop_after=2)
+    starts = []
+
+    def pgr_then_ctrl_c(*args, **kwargs):
+        starts.append(1)
+        if len(starts) == 3:
+            signal.raise_signal(signal.SIGINT)
+        return pgr(*args, **kwargs)
+
+    pgr = jaxgrasp.pgr
+    monkeypatch.setattr(jaxgrasp, "pgr", pgr_then_ctrl_c)
+    with pytest.raises(scoring.ScoreInterrupted) as stopped:
+        scoring.score(example, part, method="exact", chunk=8, progress=False)
+    monkeypatch.setattr(jaxgrasp, "pgr", pgr)
+    s1 = stopped.value.summary
     assert not s1["complete"] and s1["scored_rows"] == 16
     s2 = scoring.score(example, part, method="exact", chunk=8, progress=False, resume=True)
     assert s2["complete"] and s2["chunks_scored"] == 3
@@ -198,7 +212,6 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
 @pytest.mark.parametrize("args,message", [
     (["score", "{missing}", "--out", "{tmp}/o.h5"], "no such file"),
     (["score", "{junk}", "--out", "{tmp}/o.h5"], "not a readable"),
-    (["score", "{db}", "--out", "{tmp}/o.h5", "--dtype", "float32"], "float32 is refused"),
     (["score", "{db}", "--out", "{tmp}/o.txt"], "expected a .h5, .csv or .parquet"),
     (["score", "{db}", "--out", "{tmp}/o.h5", "--method", "nope"], "invalid choice"),
 ])

@@ -217,8 +217,6 @@ def test_merge_to_tables_and_refusals(small_db, tmp_path, capsys):
      "--process-id: expected a non-negative integer"),
     (["--num-processes", "2", "--process-id", "1"], "--coordinator: missing"),
     (["--distributed", "off", "--process-id", "1"], "--distributed off: contradicts"),
-    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "1",
-      "--dtype", "float32"], "float32 is refused"),
     (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "1", "--out", "x.txt"],
      "expected a .h5, .csv or .parquet"),
 ])

@@ -147,22 +147,35 @@ def test_convergence_certificate(ref_grasps):
 
 
 def test_no_recompile(ref_grasps):
-    from jaxgrasp import _measures
+    """New values of the grasp and of the params reuse the compiled PCR program."""
+    from jaxgrasp._cache import count_compilations, release_stored_programs
 
     g = ref_grasps[3]
+    moved = g.replace(points=g.points + 1.0)
     jaxgrasp.pcr(g)
-    before = _measures._quality_batched._cache_size()
-    jaxgrasp.pcr(g.replace(points=g.points + 1.0))
-    jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.5))
-    assert _measures._quality_batched._cache_size() == before
+    with count_compilations() as seen:
+        jaxgrasp.pcr(moved)
+        jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.5))
+    assert seen.programs == 0, seen.names
+    release_stored_programs()
+    with count_compilations() as seen:  # the counter does see a new program
+        jaxgrasp.pcr(g.broadcast(3))
+    assert "jit(quality_batched)" in seen.names
 
 
 def test_exact_and_h1_share_one_compiled_search(ref_grasps):
-    from jaxgrasp import _measures
+    from jaxgrasp._cache import count_compilations, release_stored_programs
 
     g = ref_grasps[4]
-    jaxgrasp.pgr(g, method="exact")
-    before = _measures._pgr_enumerate._cache_size()
-    jaxgrasp.pgr(g, method="h1")
-    jaxgrasp.pgr(g.replace(points=g.points * 1.01), method="exact")
-    assert _measures._pgr_enumerate._cache_size() == before
+    scaled = g.replace(points=g.points * 1.01)
+    # so that the first search is built here (compiled or read from a cache), whatever ran
+    # before
+    jax.clear_caches()
+    release_stored_programs()
+    with count_compilations() as first:
+        jaxgrasp.pgr(g, method="exact")
+    with count_compilations() as seen:
+        jaxgrasp.pgr(g, method="h1")
+        jaxgrasp.pgr(scaled, method="exact")
+    assert "jit(pgr_enumerate)" in first.names
+    assert "jit(pgr_enumerate)" not in seen.names

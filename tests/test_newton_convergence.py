@@ -19,6 +19,7 @@ import pytest
 
 import jaxgrasp
 from jaxgrasp import Status, _newton
+from jaxgrasp._problem import Problem
 
 DATA = pathlib.Path(__file__).resolve().parent / "data" / "example_db_20000_row14640.npz"
 STATES = [3, 3, 1, 3, 1, 1]
@@ -49,7 +50,7 @@ def _problem(grasp, params):
     nu = np.zeros((nc, 3))
     nu[st == 1, 0] = 1.0
     per = lambda x: jnp.full(nc, x, jnp.float64)  # noqa: E731
-    return _newton.Problem(
+    return Problem(
         f0=f0, E=E, ycols=jnp.ones(rank, bool), nu=jnp.asarray(nu),
         active=jnp.asarray(st != 3), attached=jnp.asarray(st == 1), mu=per(params.mu),
         fmin=per(params.fmin), fmax=per(params.fmax), k=per(params.k))
@@ -62,10 +63,10 @@ def test_start_is_off_the_apex_and_newton_converges(grasp):
     y0, res = jax.jit(lambda p: (
         _newton.init_state(p, params.newton_rtol).y,
         _newton.minimize(p, rtol=params.newton_rtol, max_steps=params.max_steps)))(pb)
-    assert bool(_newton.off_apex(pb, y0))
+    assert bool(pb.off_apex(y0))
     f = np.asarray(pb.f0 + pb.E @ y0).reshape(-1, 3)[np.asarray(STATES) != 3]
     assert np.all(np.linalg.norm(f, axis=1) > 0)
-    assert not bool(_newton.off_apex(pb, jnp.zeros_like(y0)))
+    assert not bool(pb.off_apex(jnp.zeros_like(y0)))
     assert int(res.status) == Status.CONVERGED
     assert int(res.n_steps) <= 10
     assert float(res.decrement) <= params.newton_rtol * float(res.value)
@@ -96,15 +97,16 @@ def test_axis_start_puts_reachable_forces_on_the_cone_axes():
     E[6:] = rng.normal(size=(3, 6))  # the detached contact's rows: ignored by the fit
     f0 = rng.normal(size=3 * nc)
     fmin, fmax = np.array([1.0, 2.0, 3.0]), np.array([30.0, 10.0, 50.0])
-    y = _newton.axis_point(jnp.asarray(f0), jnp.asarray(E), jnp.ones(6, bool), jnp.asarray(nu),
-                           jnp.asarray(active), jnp.asarray(fmin), jnp.asarray(fmax))
+    pb = Problem(f0=jnp.asarray(f0), E=jnp.asarray(E), ycols=jnp.ones(6, bool),
+                 nu=jnp.asarray(nu), active=jnp.asarray(active), attached=jnp.asarray(active),
+                 mu=jnp.full(nc, 0.8), fmin=jnp.asarray(fmin), fmax=jnp.asarray(fmax),
+                 k=jnp.full(nc, 1e-3))
+    y = pb.axis_point()
     f = (f0 + E @ np.asarray(y)).reshape(nc, 3)
     want = (0.5 * (fmin + fmax))[:, None] * nu
     np.testing.assert_allclose(f[active], want[active], rtol=0, atol=1e-7)
     # the normal-force start fits the normal components only: its tangential forces differ
-    y_ls = _newton.start_point(jnp.asarray(f0), jnp.asarray(E), jnp.ones(6, bool),
-                               jnp.asarray(nu), jnp.asarray(active), jnp.asarray(fmin),
-                               jnp.asarray(fmax))
+    y_ls = pb.start_point()
     f_ls = (f0 + E @ np.asarray(y_ls)).reshape(nc, 3)
     np.testing.assert_allclose(np.sum(f_ls * nu, 1)[active], 0.5 * (fmin + fmax)[active],
                                atol=1e-7)

@@ -100,3 +100,39 @@ def test_bad_contact_mask(mixed):
         jaxgrasp.pcr(batch, contact_mask=mask.astype(int))
     with pytest.raises(ValueError, match="contact_mask"):
         jaxgrasp.pcr(batch, contact_mask=np.ones((3, 4), bool))
+
+
+def test_smooth_pgr_ignores_padding(mixed):
+    """With contact_mask, the configurations that attach or slide a padded contact are left
+    out: the smooth PGR of the padded grasp is the unpadded one's."""
+    items, batch, mask = mixed
+    res = jaxgrasp.pgr_smooth(batch, temperature=0.5, method="h2", contact_mask=mask)
+    for i, (g, _) in enumerate(items):
+        ref = jaxgrasp.pgr_smooth(g, temperature=0.5, method="h2")
+        np.testing.assert_allclose(res.value[i], ref.value, rtol=1e-10)
+        np.testing.assert_allclose(res.max_value[i], ref.max_value, rtol=1e-10)
+        assert int(res.n_used[i]) == int(ref.n_used)
+
+
+def test_stack_pads_and_masks(mixed):
+    items, _, _ = mixed
+    grasps = [g for g, _ in items]
+    g, mask = jaxgrasp.stack(grasps)
+    assert g.batch_shape == (3,) and g.nc == 5
+    np.testing.assert_array_equal(np.asarray(mask).sum(1), [3, 4, 5])
+    res = jaxgrasp.pgr(g, method="h2", contact_mask=mask)
+    for i, one in enumerate(grasps):
+        ref = jaxgrasp.pgr(one, method="h2")
+        np.testing.assert_allclose(res.value[i], ref.value, rtol=1e-10)
+        np.testing.assert_array_equal(np.asarray(res.states[i])[:one.nc], ref.states)
+    # padding gets the one set of stand-ins: at the centre, normal +z, no Jacobian
+    pts, nrm = np.asarray(g.points[0, 3:]), np.asarray(g.normals[0, 3:])
+    np.testing.assert_array_equal(pts, np.broadcast_to(np.asarray(g.center[0]), pts.shape))
+    np.testing.assert_array_equal(nrm, np.tile([0.0, 0.0, 1.0], (2, 1)))
+    assert not np.any(np.asarray(g.J[0, 9:]))
+    with pytest.raises(ValueError, match="grasps: expected at least one"):
+        jaxgrasp.stack([])
+    with pytest.raises(ValueError, match=r"grasps\[0\]: expected an unbatched grasp"):
+        jaxgrasp.stack([g])
+    with pytest.raises(ValueError, match=r"grasps\[2\].*nc <= 4"):
+        jaxgrasp.stack(grasps, nc=4)

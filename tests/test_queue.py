@@ -84,7 +84,7 @@ def test_configurations_alone_and_in_a_batch_agree(batch):
 
 def test_active_first_equals_the_stable_sort():
     """H2's sub-problems take each configuration's non-detached contacts first."""
-    from jaxgrasp._measures import _active_first
+    from jaxgrasp._prepare import active_first
 
     rng = np.random.default_rng(1)
     for nc in (1, 2, 5, 15):
@@ -92,19 +92,20 @@ def test_active_first_equals_the_stable_sort():
         states[:30] = 3  # nothing active
         for h in range(1, nc + 1):
             want = np.argsort(states == 3, axis=1, kind="stable")[:, :h]
-            np.testing.assert_array_equal(_active_first(jnp.asarray(states), h), want)
+            np.testing.assert_array_equal(active_first(jnp.asarray(states), h), want)
 
 
 def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
     """H2's sub-problems (at most h non-detached contacts, solved on those contacts only and
     in contact space, ``C = W Kq^-1 W^T`` by Woodbury's identity) equal the full
     configurations solved in joint space, to 1e-10 relative."""
-    from jaxgrasp._measures import _flatten, _prepare, _solve_gathered, with_inverse_stiffness
+    from jaxgrasp._configuration import solve_gathered
+    from jaxgrasp._prepare import flatten, prepare, with_inverse_stiffness
 
     path = db.example_db(tmp_path / "power.h5", n=4, nc_range=(9, 15), seed=5)
     data = db.read(path)
     params = jaxgrasp.QualityParams()
-    flat, fparams, _, mask = _flatten(data.grasps(), params, jnp.asarray(data.mask))
+    flat, fparams, _, mask = flatten(data.grasps(), params, jnp.asarray(data.mask))
     rng = np.random.default_rng(2)
     n, h = 256, 3
     gid = rng.integers(0, 4, n)
@@ -114,12 +115,12 @@ def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
         active = rng.choice(real, rng.integers(1, h + 1), replace=False)
         states[r, active] = 1 if r < n // 2 else rng.integers(1, 3, active.size)
     for convention in ("paper", "syngrasp"):
-        pre = jax.vmap(lambda g, p: _prepare(g, p, convention, tables=False))(flat, fparams)
+        pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=False))(flat, fparams)
         args = (jnp.asarray(gid), jnp.asarray(states), params)
-        sub = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a, n_active=h))(
+        sub = jax.device_get(jax.jit(lambda *a: solve_gathered(*a, n_active=h))(
             with_inverse_stiffness(pre), *args))
-        full = jax.device_get(jax.jit(lambda *a: _solve_gathered(*a))(pre, *args))
-        assert np.sum(full["value"] > 0) > n // 4
-        np.testing.assert_array_equal(sub["feasible"], full["feasible"])
-        np.testing.assert_array_equal(sub["status"], full["status"])
-        np.testing.assert_allclose(sub["value"], full["value"], rtol=1e-10, atol=0)
+        full = jax.device_get(jax.jit(lambda *a: solve_gathered(*a))(pre, *args))
+        assert np.sum(full.value > 0) > n // 4
+        np.testing.assert_array_equal(sub.feasible, full.feasible)
+        np.testing.assert_array_equal(sub.status, full.status)
+        np.testing.assert_allclose(sub.value, full.value, rtol=1e-10, atol=0)

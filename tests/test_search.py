@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxgrasp
-from jaxgrasp import _measures
+from jaxgrasp import _configuration, _pgr, _prepare, _search
 from jaxgrasp import _newton
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched, thin_qr
 
@@ -53,11 +53,11 @@ def test_bound_is_below_every_optimum(ref_grasps):
     gb = g.broadcast(len(st))
     params = jaxgrasp.QualityParams(mu=0.5, fmin=0.5, fmax=20.0)
     each = jaxgrasp.configuration_quality(gb, st, params, convention="syngrasp")
-    pre = _measures._prepare(g, _measures._flatten(g, params)[1].replace(
+    pre = _prepare.prepare(g, _prepare.flatten(g, params)[1].replace(
         mu=jnp.full(5, 0.5), fmin=jnp.full(5, 0.5), fmax=jnp.full(5, 20.0),
         k=jnp.full(5, 1e-3)), "syngrasp")
-    att, sl = _measures._bounds(pre)
-    possible, lb = jax.vmap(lambda s: _measures._screen(s, att, sl))(jnp.asarray(st))
+    att, sl = _search.least_bounds(pre)
+    possible, lb = jax.vmap(lambda s: _search.screen_bound(s, att, sl))(jnp.asarray(st))
     feasible = np.asarray(each.status) != jaxgrasp.Status.INFEASIBLE
     assert not np.any(feasible & ~np.asarray(possible))  # the component count never lies
     cost = np.asarray(each.cost)[feasible]
@@ -93,11 +93,11 @@ def test_batched_elimination_matches_numpy():
 def _problems(grasp, n=48, seed=0):
     """Newton problems of ``n`` random feasible-looking configurations of ``grasp``."""
     params = jaxgrasp.QualityParams()
-    pre = _measures._prepare(grasp, params, "syngrasp")
+    pre = _prepare.prepare(grasp, params, "syngrasp")
     rng = np.random.default_rng(seed)
     st = rng.integers(1, 4, size=(4 * n, grasp.nc)).astype(np.int32)
     st = st[3 * (st == 1).sum(1) + (st == 2).sum(1) >= 6][:n]
-    pb, _, feasible = jax.vmap(lambda x: _measures._setup(pre, x, params.rank_rtol))(
+    pb, _, feasible = jax.vmap(lambda x: _configuration.setup(pre, x, params.rank_rtol))(
         jnp.asarray(st))
     return pb, np.asarray(feasible), params
 
@@ -109,9 +109,8 @@ def test_line_search_trials_equal_the_cost(ref_grasps):
     ts = jnp.array([0.0, 1e-3, 0.25, 1.0, 4.0, 64.0])
 
     def both(p, s):
-        _, line, _, _ = _newton._functions(p, params.newton_rtol)
-        direct = jax.vmap(lambda t: _newton._cost(p, s.y + t * s.dy))(ts)
-        return jax.vmap(line(s.y, s.dy))(ts), direct
+        direct = jax.vmap(lambda t: p.value(s.y + t * s.dy))(ts)
+        return jax.vmap(p.line(s.y, s.dy))(ts), direct
 
     fast, direct = map(np.asarray, jax.vmap(both)(pb, st))
     ok = feasible[:, None] & np.isfinite(direct)
@@ -137,13 +136,13 @@ def test_pooled_newton_equals_each_problem_alone(ref_grasps):
 def test_engine_calls_no_lapack(ref_grasps):
     """Two host devices running LAPACK custom calls at once deadlock on jaxlib 0.10.2."""
     g = ref_grasps[4]
-    flat, fp, _, mask = _measures._flatten(g, jaxgrasp.QualityParams(), np.ones(4, bool))
+    flat, fp, _, mask = _prepare.flatten(g, jaxgrasp.QualityParams(), np.ones(4, bool))
     free = jnp.ones((1, 4), bool)
     texts = [
-        str(jax.make_jaxpr(lambda: _measures._pgr_enumerate(
+        str(jax.make_jaxpr(lambda: _pgr.pgr_enumerate(
             flat, fp, free, mask, convention="paper", chunk=81, prune=True, n_dev=1))()),
-        str(jax.make_jaxpr(lambda: _measures._quality_batched(
-            flat, fp, _measures._all_attached(mask), convention="paper", chunk=8, n_dev=1))()),
+        str(jax.make_jaxpr(lambda: _configuration.quality_batched(
+            flat, fp, _prepare.all_attached(mask), convention="paper", chunk=8, n_dev=1))()),
     ]
     lapack = ("cholesky", "qr", "geqrf", "householder_product", "svd", "eigh", "lu",
               "triangular_solve", "schur")

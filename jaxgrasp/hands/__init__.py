@@ -6,7 +6,6 @@ from jaxgrasp.hands._paradigmatic import paradigmatic, reference_contacts
 from jaxgrasp.hands._serial import (
     Finger,
     Hand,
-    SerialHand,
     dh_transform,
     rpy_rotation,
     transform,
@@ -16,7 +15,6 @@ __all__ = [
     "Closure",
     "Finger",
     "Hand",
-    "SerialHand",
     "close_on",
     "dh_transform",
     "fig1_arm",

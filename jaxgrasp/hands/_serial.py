@@ -32,6 +32,7 @@ import numpy as np
 
 from jaxgrasp._grasp import Grasp, make_grasp
 from jaxgrasp._setup import require_float64
+from jaxgrasp.objects import centroid_normals
 
 REVOLUTE, PRISMATIC = "revolute", "prismatic"
 _KINDS = {"r": REVOLUTE, "revolute": REVOLUTE, "p": PRISMATIC, "prismatic": PRISMATIC}
@@ -414,10 +415,6 @@ class Hand:
             raise ValueError(f"contacts: t must lie in [0, 1], got {float(t)}")
         return int(f), int(l), t
 
-    def contact_position(self, q, finger: int, link: int, t) -> jax.Array:
-        """World position (3,) of a contact at fraction t (or link-frame point t) of a link."""
-        return self.contact_points(q, [(finger, link, t)])[0]
-
     def contact_points(self, q, contacts: Sequence) -> jax.Array:
         """(nc, 3) world positions of the contacts at posture q."""
         q = jnp.asarray(q, jnp.float64)
@@ -516,12 +513,11 @@ class Hand:
         if obj is not None:
             center = obj.center if center is None else center
             normals = obj.inward_normals(points) if normals is None else normals
-        if center is None:
-            center = jnp.mean(points, axis=0)
-        center = jnp.asarray(center, dtype=jnp.float64)
         if normals is None:
-            d = center[None, :] - points
-            normals = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+            center, normals = centroid_normals(points, center)
+        elif center is None:
+            center = centroid_normals(points)[0]
+        center = jnp.asarray(center, dtype=jnp.float64)
         return make_grasp(
             points, normals, J, S, center=center, contact_stiffness=contact_stiffness,
             Kq=self.Kq if Kq is None else Kq, Kz=Kz, w=w,
@@ -531,6 +527,3 @@ class Hand:
 jax.tree_util.register_dataclass(
     Hand, data_fields=["fingers", "wrist", "synergies", "q0", "Kq"],
     meta_fields=["name", "driven_joints"])
-
-#: the former name of :class:`Hand` (a hand of DH chains)
-SerialHand = Hand

@@ -1,0 +1,90 @@
+"""The argument checks the measures share; each error names the argument and what was
+expected."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp._grasp import Grasp
+from jaxgrasp._params import PARAM_RULES, QualityParams
+from jaxgrasp._setup import require_float64
+from jaxgrasp._states import ATTACHED, CONVENTIONS, DETACHED, SLIDING
+
+
+def checked_params(grasp, params, convention) -> QualityParams:
+    """float64 on, ``grasp`` a Grasp, ``params`` (default ``QualityParams()``) with possible
+    values, ``convention`` known; returns the params."""
+    require_float64()
+    if not isinstance(grasp, Grasp):
+        raise TypeError(f"grasp: expected a jaxgrasp.Grasp, got {type(grasp).__name__}")
+    if params is None:
+        params = QualityParams()
+    if not isinstance(params, QualityParams):
+        raise TypeError(f"params: expected a jaxgrasp.QualityParams, got {type(params).__name__}")
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    check_param_values(params)
+    return params
+
+
+def check_param_values(params: QualityParams) -> None:
+    """Refuse impossible parameters (only where the values are concrete, not traced)."""
+    leaves = (params.mu, params.fmin, params.fmax, params.k)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    p = dict(zip(("mu", "fmin", "fmax", "k"), (np.asarray(x) for x in leaves)))
+    for name, rule, what in PARAM_RULES:
+        if not np.all(rule(p)):
+            extra = f", fmin={p['fmin']}" if name == "fmax" else ""
+            raise ValueError(f"params.{name}: expected {what}, got {p[name]}{extra}")
+
+
+def check_chunk(chunk) -> int:
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    return int(chunk)
+
+
+def check_h(h, nc: int) -> int:
+    if int(h) != h or not 1 <= h <= nc:
+        raise ValueError(f"h: expected an integer in [1, nc={nc}], got {h!r}")
+    return int(h)
+
+
+def n_devices(devices) -> int:
+    """The local devices to use: all of them by default."""
+    available = len(jax.local_devices())
+    if devices is None:
+        return available
+    if int(devices) != devices or not 1 <= devices <= available:
+        raise ValueError(f"devices: expected an integer in [1, {available}] (the local "
+                         f"devices), got {devices!r}")
+    return int(devices)
+
+
+def check_mask(contact_mask, batch, nc):
+    """``contact_mask`` as a boolean array of shape ``batch + (nc,)`` (broadcast), or a
+    TypeError / ValueError naming it."""
+    m = jnp.asarray(contact_mask)
+    if m.dtype != jnp.bool_:
+        raise TypeError(f"contact_mask: expected booleans (True = a real contact), got dtype "
+                        f"{m.dtype}")
+    try:
+        return jnp.broadcast_to(m, batch + (nc,))
+    except ValueError:
+        raise ValueError(f"contact_mask: expected a shape that broadcasts to {batch + (nc,)}, "
+                         f"got {m.shape}") from None
+
+
+def check_states(states, grasp: Grasp):
+    """``states`` as int32 contact states of shape ``batch + (nc,)`` (an (nc,) row is
+    broadcast)."""
+    st = np.asarray(states)
+    shape = grasp.batch_shape + (grasp.nc,)
+    if st.shape not in (shape, (grasp.nc,)):
+        raise ValueError(f"states: expected shape {shape} (or ({grasp.nc},)), got {st.shape}")
+    if not np.all(np.isin(st, (ATTACHED, SLIDING, DETACHED))):
+        raise ValueError("states: every entry must be 1 (attached), 2 (sliding) or 3 (detached)")
+    return jnp.broadcast_to(jnp.asarray(st, jnp.int32), shape)

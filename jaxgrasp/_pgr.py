@@ -1,0 +1,120 @@
+"""The PGR of a batch of grasps: candidates, sweeps over the bound bands, devices, the
+differentiable re-solve of each grasp's best, and the two compiled entry programs."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxgrasp._configuration import solve_per_grasp
+from jaxgrasp._prepare import prepare, with_inverse_stiffness
+from jaxgrasp._result import QualityResult, quality_result
+from jaxgrasp._search import (
+    BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Candidates, Found,
+    SearchOptions, bands, least_bounds, merge, search,
+)
+from jaxgrasp._sharding import per_device
+from jaxgrasp._states import DETACHED, SLIDING, decode_free
+
+
+def candidates(nc, table, free, mask) -> Candidates:
+    """The candidates of the grasps of a batch: ``table`` rows, or 3^m over each grasp's
+    ``free`` contacts (the others sliding).
+
+    Padded contacts (``mask`` False) are detached in every candidate: a table row that
+    attaches or slides one is replaced by the all-detached configuration (infeasible, never
+    solved) and not counted, so a padded grasp has the candidates of the unpadded one.
+    """
+    n = mask.shape[0]
+    if table is not None:
+        valid = jnp.all(mask[:, None, :] | (table[None] == DETACHED), axis=2)  # (n, rows)
+        idle = jnp.full((nc,), DETACHED, jnp.int32)
+        span = jnp.full((n,), table.shape[0], jnp.int64)
+        return Candidates(gen=lambda g, i: jnp.where(valid[g, i], table[i], idle), span=span,
+                          count=jnp.sum(valid, axis=1).astype(jnp.int64))
+    fixed = jnp.where(mask, SLIDING, DETACHED).astype(jnp.int32)
+    free = free & mask
+    count = jnp.int64(3) ** jnp.sum(free, axis=1).astype(jnp.int64)
+    return Candidates(gen=lambda g, i: decode_free(i, free[g], fixed[g]), span=count,
+                      count=count)
+
+
+def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
+              n_active=None) -> QualityResult:
+    """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
+
+    The sweeps (bands of the V bound) run one after the other; in each, every device
+    searches its share of the candidates from the best found so far, and the devices'
+    results are merged between sweeps.
+    """
+    nc = grasp.points.shape[-2]
+    n = grasp.points.shape[0]
+    found = Found.nothing(n)
+
+    # what the sweeps share, once per grasp; the search itself is not differentiated (the
+    # gradient of PGR is that of its best configuration, the states held fixed)
+    sgrasp, sparams = lax.stop_gradient((grasp, params))
+    # per-state tables pay off only when every candidate shares them (one grasp)
+    pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=n == 1))(sgrasp, sparams)
+    if n_active is not None and n > 1:
+        pre = with_inverse_stiffness(pre)
+    bounds = jax.vmap(least_bounds)(pre)
+    shared = (pre, bounds, sparams, free, mask, table)
+    opts = SearchOptions(
+        chunk=chunk, prune=prune,
+        solve_chunk=min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK),
+        n_active=n_active,
+        # H2's dual bound needs a best value first: worth it only past the first round
+        dual_bound=(prune and n_active is not None and table is not None
+                    and table.shape[0] > FIRST_ROUND))
+
+    def sweep(b, found, d, n_parts, shared):
+        pre, bounds, params, free, mask, table = shared
+        cands = candidates(nc, table, free, mask)
+        edges = jax.vmap(lambda bd, c: bands(bd, c, BAND_MIN))(bounds, cands.count)
+        return search(pre, bounds, params, cands, (edges[:, b], edges[:, b + 1]), found, opts,
+                      d, n_parts)
+
+    if n_dev == 1:
+        def step(b, found):
+            return sweep(b, found, 0, 1, shared)
+    else:
+        sharded = per_device(lambda d, fd, b, sh: sweep(b, fd, d, n_dev, sh), n_dev,
+                             (True, False, False, False))
+
+        def step(b, found):
+            zero = jnp.zeros_like(found.n_solved)
+            fresh = found._replace(n_solved=zero, n_feas=zero, n_unconv=zero)
+            merged = jax.vmap(merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh, b, shared))
+            return merged._replace(n_solved=found.n_solved + merged.n_solved,
+                                   n_feas=found.n_feas + merged.n_feas,
+                                   n_unconv=found.n_unconv + merged.n_unconv)
+
+    found = lax.fori_loop(0, N_BANDS, step, found)
+
+    # the best configurations re-solved differentiably, one compacted solve for the batch
+    cands = candidates(nc, table, free, mask)
+    best = jax.vmap(cands.gen)(jnp.arange(n), jnp.where(found.n_solved > 0, found.best_i, 0))
+    sol = solve_per_grasp(grasp, params, best, convention)
+    return jax.vmap(quality_result)(sol, best, cands.count, found.n_solved, found.n_feas,
+                                    found.n_unconv, found.unconv_ub >= found.best_v)
+
+
+@functools.partial(jax.jit,
+                   static_argnames=("convention", "chunk", "prune", "n_dev", "n_active"))
+def pgr_table(grasp, params, table, mask, convention, chunk, prune, n_dev, n_active=None):
+    """The search over the rows of ``table``; ``n_active``: the most non-detached contacts of
+    a row (H2: h), or None."""
+    free = jnp.zeros(grasp.points.shape[:2], bool)
+    return pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
+                     n_active)
+
+
+@functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
+def pgr_enumerate(grasp, params, free, mask, convention, chunk, prune, n_dev):
+    """The search over 3^m configurations of each grasp's ``free`` contacts: exact (all
+    free) and H1 (free from the PCR forces) share this compiled program."""
+    return pgr_batch(grasp, params, convention, chunk, None, free, mask, prune, n_dev)

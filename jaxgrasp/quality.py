@@ -1,0 +1,293 @@
+"""The robustness measures: PCR, PGR, the smooth PGR and one configuration's quality.
+
+Each function checks its arguments (``_checks``), flattens the batch and fills the padding
+(``_prepare``), runs one compiled program (``_configuration``, ``_pgr``, ``_smooth``) and
+restores the batch shape. docs/architecture.md follows a call through these stages.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp._cache import stored_program
+from jaxgrasp._checks import check_chunk, check_h, check_states, checked_params, n_devices
+from jaxgrasp._configuration import basis_one, quality_batched
+from jaxgrasp._grasp import Grasp
+from jaxgrasp._params import QualityParams
+from jaxgrasp._pgr import pgr_enumerate, pgr_table
+from jaxgrasp._prepare import all_attached, flatten, unflatten
+from jaxgrasp._result import QualityResult, SmoothResult
+from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
+from jaxgrasp._states import DETACHED, h1_free_contacts, h2_configurations
+
+__all__ = ["EXACT_NC_LIMIT", "METHODS", "SMOOTH_NC_LIMIT", "configuration_quality",
+           "internal_force_basis", "pcr", "pgr", "pgr_smooth"]
+
+#: the configuration sets of :func:`pgr`
+METHODS = ("exact", "h1", "h2")
+#: above this many contacts the exact PGR (3^nc configurations) needs ``allow_large=True``
+EXACT_NC_LIMIT = 16
+
+
+def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper",
+        chunk: int = 1024, devices: int | None = None, contact_mask=None):
+    """Return the Potential Contact Robustness: every contact attached (Eq. (12)).
+
+    ``PCR = 1 / min_y V(-G_K^R w + E y)``, 0 when ``K^(1/2) G^T`` has rank < 6.
+    Differentiable (``jax.grad``, ``jit``, ``vmap``) in every float field of the grasp and
+    the params, by implicit differentiation at the optimum (docs/gradients.md).
+
+    Args:
+      grasp: a Grasp, optionally with leading batch axes.
+      params: QualityParams (default mu 0.8, fmin 1, fmax 30, k 1e-3).
+      convention: "paper" or "syngrasp" (only matters for stiffness that is not isotropic).
+      chunk: grasps per compacted Newton batch when the grasp is batched.
+      devices: how many local devices share a batch of grasps (default: all of them).
+      contact_mask: optional (..., nc) bools, False for padding: a grasp stored with fewer
+        real contacts than nc (a database padded to a common nc). Padded contacts are
+        detached in every configuration and counted nowhere, whatever data they hold, so
+        the result equals that of the unpadded grasp and mixed batches share one program.
+
+    Returns:
+      A :class:`QualityResult` (batched like the grasp).
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(3))
+      >>> r = jaxgrasp.pcr(g)
+      >>> round(float(r.value), 4), int(r.status)
+      (24.7509, 0)
+    """
+    params = checked_params(grasp, params, convention)
+    chunk = check_chunk(chunk)
+    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    return unflatten(stored_program(quality_batched, (flat, fparams, all_attached(mask)),
+                                     convention=convention, chunk=chunk,
+                                     n_dev=n_devices(devices)), batch)
+
+
+def pgr(
+    grasp: Grasp,
+    params: QualityParams | None = None,
+    *,
+    method: str = "exact",
+    h: int = 3,
+    eta_deg: float = 1.0,
+    convention: str = "paper",
+    chunk: int = 1024,
+    allow_large: bool = False,
+    prune: bool = True,
+    devices: int | None = None,
+    contact_mask=None,
+):
+    """Return the Potential Grasp Robustness: the best PCR over contact-state configurations.
+
+    Each contact is attached (1), sliding with normal force only (2) or detached (3)
+    (Pozzi et al. 2017, Sec. III-B, Eq. (13)). Configurations are searched on the device in
+    rounds with a running best per grasp (ties: the first in MATLAB ``permn`` / ``nchoosek``
+    order); a batch of grasps shares one work queue.
+    Under ``jax.grad`` the search is not differentiated: the gradient is that of the best
+    configuration's quality, its states held fixed (see also :func:`pgr_smooth`).
+
+    Args:
+      grasp: a Grasp, optionally batched.
+      params: QualityParams.
+      method: "exact" (all 3^nc), "h1" (contacts whose PCR force is within ``eta_deg`` of the
+        friction-cone boundary are fixed sliding, the others run over all 3 states) or "h2"
+        (h attached contacts, the others detached: C(nc, h) configurations).
+      h: attached contacts of H2.
+      eta_deg: angular margin of H1, degrees.
+      convention: "paper" (sliding force along the true normal, H1 rule of the paper) or
+        "syngrasp" (SynGrasp 2.2: world-z sliding force; H1 also fixes forces within
+        ``eta_deg`` of the normal).
+      chunk: the most candidates a grasp adds to one round of its search (its first round
+        takes ``FIRST_ROUND``, each next one twice as many). The candidates of all the
+        grasps of a batch form one queue, solved together in Newton batches of
+        ``SOLVE_CHUNK``; a grasp's result does not depend on the other grasps of its batch.
+      allow_large: permit exact enumeration above ``EXACT_NC_LIMIT`` contacts.
+      prune: skip the configurations whose lower bound on V shows they cannot beat the best
+        found so far (H2 also uses a dual bound from the best so far, docs/model.md; exact:
+        the result is the same; ``n_solved`` counts what was solved).
+      devices: how many local devices share the candidates (default: all of them).
+      contact_mask: optional (..., nc) bools, False for padding: a grasp stored with fewer
+        real contacts than nc (a database padded to a common nc). Padded contacts are
+        detached in every configuration and counted nowhere, whatever data they hold, so
+        the result (``n_configurations`` included) equals that of the unpadded grasp and
+        mixed batches share one program.
+
+    Returns:
+      A :class:`QualityResult` of the best configuration.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.pgr(g, convention="syngrasp")
+      >>> round(float(r.value), 4), r.states.tolist()
+      (31.1311, [1, 1, 3, 1])
+    """
+    params = checked_params(grasp, params, convention)
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    nc = grasp.nc
+    if method == "h2":
+        h = check_h(h, nc)
+    if method == "exact" and nc > EXACT_NC_LIMIT and not allow_large:
+        raise ValueError(
+            f"method='exact' with nc={nc} contacts means 3^{nc} = {3**nc:.3g} "
+            f"configurations; above nc={EXACT_NC_LIMIT} pass allow_large=True, or use "
+            "method='h1' or 'h2'"
+        )
+    if not eta_deg > 0:
+        raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
+    chunk = check_chunk(chunk)
+    n_dev = n_devices(devices)
+    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    n = flat.points.shape[0]
+    if method == "h2":
+        table = jnp.asarray(h2_configurations(nc, h))
+        # each H2 candidate is solved on its h attached contacts (the others are detached)
+        res = stored_program(pgr_table, (flat, fparams, table, mask), convention=convention,
+                             chunk=min(chunk, table.shape[0]), prune=bool(prune),
+                             n_dev=n_dev, n_active=h if h < nc else None)
+    else:
+        if method == "exact":
+            free = jnp.ones((n, nc), bool)
+        else:
+            pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask)),
+                                     convention=convention, chunk=1024, n_dev=n_dev)
+            lam = pcr_res.lam.reshape(n, nc, 3)
+            free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
+            if not isinstance(free, jax.core.Tracer):
+                # the PCR's output is sharded over the devices; uncommitted like the exact
+                # search's inputs, H1 shares its compiled program
+                free = jnp.asarray(jax.device_get(free))
+        res = stored_program(pgr_enumerate, (flat, fparams, free, mask),
+                             convention=convention, chunk=min(chunk, 3**nc),
+                             prune=bool(prune), n_dev=n_dev)
+    return unflatten(res, batch)
+
+
+def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature,
+               method: str = "exact", h: int = 3, convention: str = "paper",
+               chunk: int = 1024, allow_large: bool = False,
+               contact_mask=None) -> SmoothResult:
+    """Return a smooth PGR: a log-sum-exp over the configurations at ``temperature``.
+
+    ``T log sum_c exp(Q_c / T)`` with Q_c the quality of configuration c (every one of the
+    3^nc for ``method="exact"``, the C(nc, h) of H2 for ``"h2"``), over the feasible ones.
+    It lies between the PGR and the PGR + ``T log n``, tends to the PGR as T -> 0, and its
+    gradient is defined everywhere (a softmax-weighted mean of the configurations'
+    gradients; the exact PGR's gradient jumps when its best configuration changes). Every
+    configuration is solved (no pruning), so this is for nc up to about 10.
+
+    Args:
+      grasp: a Grasp, optionally batched. params: QualityParams.
+      temperature: T > 0, in units of the quality (a scalar or one per grasp).
+      method: "exact" or "h2". h: attached contacts of H2.
+      convention: "paper" or "syngrasp". chunk: configurations per vmapped solve.
+      allow_large: permit ``method="exact"`` above ``SMOOTH_NC_LIMIT`` contacts.
+      contact_mask: optional (..., nc) bools, False for padded contacts: the configurations
+        that attach or slide one are left out, so the result equals that of the unpadded
+        grasp (see :func:`pcr`).
+
+    Returns:
+      A :class:`SmoothResult`.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.pgr_smooth(g, temperature=0.1, convention="syngrasp")
+      >>> round(float(r.max_value), 4), bool(r.max_value <= r.value)
+      (31.1311, True)
+    """
+    params = checked_params(grasp, params, convention)
+    nc = grasp.nc
+    if method == "exact":
+        if nc > SMOOTH_NC_LIMIT and not allow_large:
+            raise ValueError(
+                f"method='exact' with nc={nc}: the smooth PGR solves all 3^{nc} = {3**nc:.3g} "
+                f"configurations; above nc={SMOOTH_NC_LIMIT} pass allow_large=True, or use "
+                "method='h2'")
+        table = all_configurations(nc)
+    elif method == "h2":
+        table = h2_configurations(nc, check_h(h, nc))
+    else:
+        raise ValueError(f"method: expected 'exact' or 'h2', got {method!r}")
+    chunk = check_chunk(chunk)
+    if not isinstance(temperature, jax.core.Tracer) and not np.all(np.asarray(temperature) > 0):
+        raise ValueError(f"temperature: expected a positive value, got {temperature!r}")
+    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    n = flat.points.shape[0]
+    T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), batch).reshape(n)
+    res = smooth_batch(flat, fparams, jnp.asarray(table), T, convention,
+                       min(chunk, table.shape[0]), mask)
+    return unflatten(res, batch)
+
+
+def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
+                          convention: str = "paper", chunk: int = 1024,
+                          devices: int | None = None, contact_mask=None) -> QualityResult:
+    """Return the quality ``1 / min_y V`` of one contact-state configuration.
+
+    Args:
+      grasp: a Grasp, optionally batched.
+      states: (nc,) or (..., nc) ints, 1 attached, 2 sliding, 3 detached.
+      params: QualityParams.
+      convention: "paper" or "syngrasp".
+      chunk: grasps per compacted Newton batch when the grasp is batched.
+      devices: how many local devices share a batch of grasps (default: all of them).
+      contact_mask: optional (..., nc) bools, False for padded contacts: they are detached
+        whatever ``states`` says (see :func:`pcr`).
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(4))
+      >>> r = jaxgrasp.configuration_quality(g, [1, 1, 3, 1], convention="syngrasp")
+      >>> round(float(r.value), 4)
+      31.1311
+    """
+    params = checked_params(grasp, params, convention)
+    states = check_states(states, grasp)
+    chunk = check_chunk(chunk)
+    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    n = flat.points.shape[0]
+    states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
+    res = quality_batched(flat, fparams, states, convention, chunk, n_devices(devices))
+    return unflatten(res, batch)
+
+
+def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
+                         rank_rtol: float = QualityParams.rank_rtol):
+    """Return the controllable internal forces of one configuration of one grasp.
+
+    Args:
+      grasp: an unbatched Grasp. states: (nc,) contact states.
+      convention: "paper" or "syngrasp". rank_rtol: relative rank tolerance.
+
+    Returns:
+      ``(f0, E, rank, feasible)``: the particular reduced force (3 nc,) ``-G_K^R w``, the
+      orthonormal basis E (3 nc, rank) in reduced coordinates (per contact the components
+      of its selection basis), its rank, and whether ``K^(1/2) G^T`` has rank 6.
+
+    Example:
+      >>> import jaxgrasp
+      >>> from jaxgrasp import hands
+      >>> g = hands.paradigmatic().grasp(hands.reference_contacts(5))
+      >>> f0, E, rank, feasible = jaxgrasp.internal_force_basis(
+      ...     g, [3, 3, 1, 1, 2], convention="syngrasp")
+      >>> rank, feasible
+      (1, True)
+    """
+    checked_params(grasp, QualityParams(), convention)
+    if grasp.batch_shape:
+        raise ValueError(f"grasp: expected an unbatched grasp, got batch shape {grasp.batch_shape}")
+    states = check_states(states, grasp)
+    f0, E, ycols, feasible = basis_one(grasp, states, convention, float(rank_rtol))
+    cols = np.asarray(ycols)
+    return f0, E[:, cols], int(cols.sum()), bool(feasible)
