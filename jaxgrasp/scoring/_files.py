@@ -1,0 +1,284 @@
+"""The results file: its layout, reading it, the CSV and Parquet tables, the output checks."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+
+import numpy as np
+
+from jaxgrasp._io import atomic_path
+from jaxgrasp.quality import METHODS as PGR_METHODS
+
+METHODS = ("pcr",) + PGR_METHODS
+RESULT_FIELDS = ("value", "status", "states", "n_configurations", "n_solved")
+SUFFIXES = (".h5", ".hdf5", ".csv", ".parquet")
+FORMAT = "jaxgrasp-results"
+PART_NAME = re.compile(r"\.part-(\d+)-of-(\d+)\.h5")
+
+
+class ResumeError(ValueError):
+    """An existing results file does not belong to this run (``reason`` says why; the
+    remedy is to overwrite it)."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(f"{reason}; pass overwrite=True to score it again")
+
+
+class OutputExistsError(FileExistsError):
+    """``out`` exists and neither resume nor overwrite was asked for."""
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+        super().__init__(f"out: {path} exists; pass resume=True to continue it or "
+                         "overwrite=True to replace it")
+
+
+class NotResultsError(ValueError):
+    """A file that is not a results file of :func:`score`."""
+
+
+class ScoreInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped :func:`score` at a chunk boundary; ``summary`` says what is
+    committed (every committed chunk is complete: resume to score the rest)."""
+
+    def __init__(self, summary: dict, out):
+        self.summary = summary
+        self.out = pathlib.Path(out)
+        super().__init__(f"interrupted: {summary['scored_rows']} of {summary['grasps']} "
+                         f"grasps committed to {out}")
+
+
+class MergeError(ValueError):
+    """Part files that cannot be merged: missing, incomplete or of another run."""
+
+
+def run_key(db_path, n, nc, method, h, convention, chunk, params, lam):
+    return json.dumps(dict(db=str(pathlib.Path(db_path).resolve()), n=n, nc=nc, method=method,
+                           h=h if method == "h2" else None, convention=convention, chunk=chunk,
+                           params=params, lam=bool(lam)), sort_keys=True)
+
+
+def layout(f, key, n, nc, n_chunks, lam, object_id):
+    """Fill an open, empty HDF5 file with the datasets of n unscored rows."""
+    import h5py
+
+    f.attrs["format"] = FORMAT
+    f.attrs["run"] = key
+    f.create_dataset("value", data=np.full(n, np.nan))
+    f.create_dataset("status", data=np.full(n, -1, np.int32))
+    f.create_dataset("states", data=np.zeros((n, nc), np.int8))
+    f.create_dataset("n_configurations", data=np.zeros(n, np.int64))
+    f.create_dataset("n_solved", data=np.zeros(n, np.int64))
+    if lam:
+        f.create_dataset("lam", data=np.full((n, 3 * nc), np.nan))
+    if object_id is not None:
+        f.create_dataset("object_id", data=np.asarray(object_id).astype(object),
+                         dtype=h5py.string_dtype())
+    f.create_dataset("committed", data=np.zeros(n_chunks, bool))
+    f.create_dataset("seconds", data=np.zeros(n_chunks))
+
+
+def create(path, key, n, nc, n_chunks, lam, object_id, part=None):
+    import h5py
+
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        layout(f, key, n, nc, n_chunks, lam, object_id)
+        if part is not None:
+            f.attrs["part"] = json.dumps(part, sort_keys=True)
+
+
+def part_attr(f):
+    return json.loads(f.attrs["part"]) if "part" in f.attrs else None
+
+
+def part_path(out, process_index: int, process_count: int) -> pathlib.Path:
+    """The part file that process ``process_index`` of ``process_count`` writes for ``out``.
+
+    Example:
+      >>> from jaxgrasp import scoring
+      >>> scoring.part_path("res.csv", 1, 4).name
+      'res.csv.part-1-of-4.h5'
+    """
+    out = pathlib.Path(out)
+    return out.with_name(f"{out.name}.part-{int(process_index)}-of-{int(process_count)}.h5")
+
+
+def read_results(path) -> dict:
+    """The rows of the committed chunks of a results file (``.h5``, also of a killed run, or
+    a part file of one process) or of a finished CSV / Parquet file, as a dict of arrays
+    (``index``: the database rows)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    if path.suffix not in SUFFIXES:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (expected "
+                              f"{', '.join(SUFFIXES)})")
+    need = ("index", "value", "status", "states", "n_configurations", "n_solved")
+    if path.suffix == ".parquet":
+        try:
+            table = pyarrow_module().parquet.read_table(path).to_pydict()
+        except Exception as err:  # noqa: BLE001 - pyarrow's many error types
+            raise NotResultsError(f"{path}: not a readable Parquet file ({err})") from None
+        _require_columns(path, table, need)
+        out = {k: np.asarray(v) for k, v in table.items()}
+        out["states"] = list(table["states"])
+        return out
+    if path.suffix == ".csv":
+        import csv
+
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            _require_columns(path, reader.fieldnames or [], need)
+            rows = list(reader)
+        out = {"index": np.array([int(r["index"]) for r in rows], np.int64),
+               "value": np.array([float(r["value"]) for r in rows]),
+               "status": np.array([int(r["status"]) for r in rows], np.int32),
+               "states": [r["states"] for r in rows],
+               "n_configurations": np.array([int(r["n_configurations"]) for r in rows]),
+               "n_solved": np.array([int(r["n_solved"]) for r in rows])}
+        if rows and "object_id" in rows[0]:
+            out["object_id"] = np.array([r["object_id"] for r in rows])
+        return out
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (not an "
+                              "HDF5 file)") from None
+    with f:
+        if f.attrs.get("format") != FORMAT:
+            missing = [k for k in ("committed",) + RESULT_FIELDS if k not in f]
+            raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` ("
+                                  + (f"no dataset {missing[0]!r}" if missing else
+                                     f"no attribute format = {FORMAT!r}") + ")")
+        committed = f["committed"][()]
+        chunk = json.loads(f.attrs["run"])["chunk"]
+        part = part_attr(f)
+        n = f["value"].shape[0]
+        done = np.zeros(n, bool)
+        for c in np.flatnonzero(committed):
+            done[c * chunk:(c + 1) * chunk] = True
+        out = {"index": np.flatnonzero(done) + (part["start"] if part else 0)}
+        for name in RESULT_FIELDS + ("lam", "object_id"):
+            if name in f:
+                v = f[name][()][done]
+                if name == "object_id":
+                    v = np.array([x.decode() if isinstance(x, bytes) else str(x) for x in v])
+                out[name] = v
+        out["run"] = json.loads(f.attrs["run"])
+        if part:
+            out["part"] = part
+        out["seconds"] = f["seconds"][()][committed]
+    return out
+
+
+def _require_columns(path, have, need):
+    missing = [k for k in need if k not in have]
+    if missing:
+        raise NotResultsError(f"{path}: not a results file of `jaxgrasp score` (no column "
+                              f"{missing[0]!r})")
+
+
+def pyarrow_module():
+    try:
+        import pyarrow
+        import pyarrow.parquet  # noqa: F401
+    except ImportError as err:
+        raise ImportError("a .parquet output needs pyarrow: pip install pyarrow (or the "
+                          "'parquet' extra of jaxgrasp)") from err
+    return pyarrow
+
+
+def _status_name(code) -> str:
+    from jaxgrasp._result import Status
+
+    return Status(int(code)).name
+
+
+def _states_text(row) -> str:
+    """The states of a grasp's real contacts as digits (a padded contact is 0 in the HDF5
+    results and has no digit here)."""
+    return "".join(str(int(s)) for s in row if s != 0)
+
+
+def write_parquet(ckpt, out):
+    pa = pyarrow_module()
+    res = read_results(ckpt)
+    cols = {"index": res["index"], "value": res["value"], "status": res["status"],
+            "status_name": [_status_name(s) for s in res["status"]],
+            "states": [_states_text(row) for row in res["states"]],
+            "n_configurations": res["n_configurations"], "n_solved": res["n_solved"]}
+    if "object_id" in res:
+        cols["object_id"] = list(res["object_id"])
+    with atomic_path(out) as tmp:
+        pa.parquet.write_table(pa.table(cols), tmp)
+
+
+def write_csv(ckpt, out):
+    import csv
+
+    res = read_results(ckpt)
+    with atomic_path(out) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        cols = ["index", "value", "status", "status_name", "states", "n_configurations",
+                "n_solved"]
+        has_id = "object_id" in res
+        w.writerow(cols + (["object_id"] if has_id else []))
+        for j, i in enumerate(res["index"]):
+            row = [int(i), repr(float(res["value"][j])), int(res["status"][j]),
+                   _status_name(res["status"][j]), _states_text(res["states"][j]),
+                   int(res["n_configurations"][j]), int(res["n_solved"][j])]
+            w.writerow(row + ([res["object_id"][j]] if has_id else []))
+
+
+def output_path(out, method, chunk) -> pathlib.Path:
+    """Check the options that need no database; returns ``out`` as a path."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    out = pathlib.Path(out)
+    if out.suffix not in SUFFIXES:
+        raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")
+    if out.suffix == ".parquet":
+        pyarrow_module()  # fail before any work
+    return out
+
+
+def is_table(out) -> bool:
+    """A CSV / Parquet output is written whole at the end from an HDF5 checkpoint."""
+    return pathlib.Path(out).suffix in (".csv", ".parquet")
+
+
+def checkpoint_of(out) -> pathlib.Path:
+    return out.with_name(out.name + ".ckpt.h5") if is_table(out) else out
+
+
+def checkpoint_path(out) -> pathlib.Path:
+    """The HDF5 file a run into ``out`` commits its chunks to (``out`` itself, or the
+    checkpoint of a CSV / Parquet output)."""
+    return checkpoint_of(pathlib.Path(out))
+
+
+def check_params(params: dict, where: str | None = None) -> None:
+    """Refuse impossible mu / fmin / fmax / k (scalars, or per-grasp arrays naming the first
+    bad row) before anything is written. ``where``: the prefix of a per-grasp message."""
+    from jaxgrasp._params import PARAM_RULES
+
+    p = {k: np.asarray(v, np.float64) for k, v in params.items()}
+    for name, rule, what in PARAM_RULES:
+        ok = rule(p) & np.isfinite(p[name])
+        if np.all(ok):
+            continue
+        if p[name].ndim == 0:
+            extra = f" (fmin = {float(p['fmin']):g})" if name == "fmax" else ""
+            raise ValueError(f"{name}: expected {what}, got {float(p[name]):g}{extra}")
+        i = int(np.flatnonzero(~ok)[0])
+        raise ValueError(f"{where} {name!r}, row {i}: expected {what}, got "
+                         f"{float(p[name][i]):g}"
+                         + (f" (fmin = {float(p['fmin'][i]):g})" if name == "fmax" else "")
+                         + f" ({int(np.sum(~ok))} rows bad)")
