@@ -84,6 +84,18 @@ def stack(grasps, nc: int | None = None) -> tuple[Grasp, jax.Array]:
                  Kz=many(lambda g: g.Kz), w=many(lambda g: g.w)), mask
 
 
+def group_by_nc(grasps) -> dict:
+    """``{nc: (indices, batched Grasp)}``: unbatched grasps grouped by contact count, in the
+    order each count first appears, each group one batch (one compiled program per nc;
+    :func:`stack` and ``contact_mask`` make one batch of all of them instead)."""
+    groups: dict[int, list[int]] = {}
+    for i, g in enumerate(grasps):
+        groups.setdefault(g.nc, []).append(i)
+    return {nc: (np.array(idx), jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                                       *[grasps[i] for i in idx]))
+            for nc, idx in groups.items()}
+
+
 def flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
     """``(grasp, params, batch shape, mask)`` with one leading batch axis; padded contacts
     get :func:`fill_padding`'s stand-in data."""

@@ -26,6 +26,7 @@ from jaxgrasp._grasp import Grasp
 from jaxgrasp._linalg import thin_qr
 from jaxgrasp.quality import pcr, pgr, pgr_smooth
 from jaxgrasp._params import QualityParams
+from jaxgrasp._prepare import group_by_nc
 
 OBJECTIVES = ("pcr", "pgr_h2", "pgr_smooth")
 AGGREGATES = ("mean", "log_mean", "min")
@@ -98,12 +99,10 @@ def _groups(grasps) -> list[Grasp]:
                 jax.tree_util.tree_map(lambda x: x[None], grasps)]
     if not isinstance(grasps, Sequence) or len(grasps) == 0:
         raise ValueError("grasps: expected a Grasp or a non-empty sequence of Grasps")
-    by_nc: dict[int, list[Grasp]] = {}
     for i, g in enumerate(grasps):
         if not isinstance(g, Grasp) or g.batch_shape:
             raise ValueError(f"grasps[{i}]: expected an unbatched jaxgrasp.Grasp")
-        by_nc.setdefault(g.nc, []).append(g)
-    return [jax.tree_util.tree_map(lambda *x: jnp.stack(x), *gs) for gs in by_nc.values()]
+    return [batch for _, batch in group_by_nc(list(grasps)).values()]
 
 
 def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int,

@@ -6,12 +6,11 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from jaxgrasp._grasp import Grasp, make_grasp
+from jaxgrasp._prepare import group_by_nc
 from jaxgrasp.mujoco._presets import (
     DEFAULT_CONTACT_STIFFNESS, DEFAULT_JOINT_STIFFNESS, SimHand, dense_moment, is_position,
 )
@@ -282,19 +281,14 @@ class SimGrasps:
         """Group the grasps by number of contacts: ``{nc: (pose indices, batched Grasp)}``.
 
         Each group is one batched call of :func:`jaxgrasp.pcr` / :func:`jaxgrasp.pgr` with
-        one compiled program per nc. Grasps of different nc can also share one call: pad them
-        to a common nc and pass ``contact_mask`` (the padded contacts then change nothing; see
-        :func:`jaxgrasp.pgr`), which is one program for all of them.
+        one compiled program per nc. Grasps of different nc can also share one call:
+        :func:`jaxgrasp.stack` pads them to a common nc and returns the ``contact_mask`` to
+        pass (the padded contacts then change nothing), one program for all of them.
         """
-        groups: dict[int, list[int]] = {}
-        for k, (g, i) in enumerate(zip(self.grasps, self.info)):
-            if g is not None and (i.held or not held_only):
-                groups.setdefault(g.nc, []).append(k)
-        out = {}
-        for nc, idx in sorted(groups.items()):
-            batch = jax.tree.map(lambda *xs: jnp.stack(xs), *[self.grasps[k] for k in idx])
-            out[nc] = (np.array(idx), batch)
-        return out
+        keep = [k for k, (g, i) in enumerate(zip(self.grasps, self.info))
+                if g is not None and (i.held or not held_only)]
+        groups = group_by_nc([self.grasps[k] for k in keep])
+        return {nc: (np.array(keep)[idx], batch) for nc, (idx, batch) in sorted(groups.items())}
 
 
 def grasps_from_sim(hand: SimHand, obj: GraspObject, poses: Sequence, **kwargs) -> SimGrasps:
