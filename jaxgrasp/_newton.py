@@ -72,7 +72,7 @@ class _State:
 
 
 def _functions(pb: Problem, rtol):
-    full, line = pb.value_grad_hessian, pb.line
+    _, full, line = pb.cost_functions()
     fix = jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
 
     def direction(g, H):

@@ -46,39 +46,54 @@ class Problem:
     fmax: jax.Array
     k: jax.Array
 
-    def _forces(self, y):
-        return (self.f0 + self.E @ y).reshape(self.nu.shape[0], 3)
+    def cost_functions(self):
+        """``(value, value_grad_hessian, line)``: V, ``(V, dV/dy, d2V/dy2)`` and the line
+        ``(y, dy) -> (t -> V(y + t dy))`` as functions of y. What they share is computed
+        here, once: called outside a loop, it stays out of the loop's body."""
+        f0, E, nu, active, attached = self.f0, self.E, self.nu, self.active, self.attached
+        mu, fmin, fmax, k = self.mu, self.fmin, self.fmax, self.k
+        nc = nu.shape[0]
+        n_act = jnp.maximum(jnp.sum(active), 1).astype(f0.dtype)
+        Eb = E.reshape(nc, 3, -1)
+
+        def value(y):
+            f = (f0 + E @ y).reshape(nc, 3)
+            return barrier_cost(f, nu, active, attached, mu, fmin, fmax, k)
+
+        def value_grad_hessian(y):
+            f = (f0 + E @ y).reshape(nc, 3)
+            v, g, H = contact_terms(f, nu, active, attached, mu, fmin, fmax, k)
+            gy = jnp.einsum("ikz,ik->z", Eb, g) / n_act
+            Hy = jnp.einsum("ikz,ikl,ilw->zw", Eb, H, Eb) / n_act
+            return jnp.sum(v) / n_act, gy, Hy
+
+        def line(y, dy):
+            # a trial of the line search costs the barriers only: |f|^2 and f_n are
+            # quadratic and linear in t
+            fy = (f0 + E @ y).reshape(nc, 3)
+            fd = (E @ dy).reshape(nc, 3)
+            a, b, c = jnp.sum(fy * fy, -1), 2.0 * jnp.sum(fy * fd, -1), jnp.sum(fd * fd, -1)
+            p, q = jnp.sum(fy * nu, -1), jnp.sum(fd * nu, -1)
+
+            def at(t):
+                return cost_of(a + t * (b + t * c), p + t * q, active, attached, mu, fmin,
+                               fmax, k)
+
+            return at
+
+        return value, value_grad_hessian, line
 
     def value(self, y):
         """V at y."""
-        return barrier_cost(self._forces(y), self.nu, self.active, self.attached, self.mu,
-                            self.fmin, self.fmax, self.k)
+        return self.cost_functions()[0](y)
 
     def value_grad_hessian(self, y):
         """``(V, dV/dy, d2V/dy2)`` at y, from the per-contact terms."""
-        nc = self.nu.shape[0]
-        n_act = jnp.maximum(jnp.sum(self.active), 1).astype(self.f0.dtype)
-        Eb = self.E.reshape(nc, 3, -1)
-        v, g, H = contact_terms(self._forces(y), self.nu, self.active, self.attached, self.mu,
-                                self.fmin, self.fmax, self.k)
-        gy = jnp.einsum("ikz,ik->z", Eb, g) / n_act
-        Hy = jnp.einsum("ikz,ikl,ilw->zw", Eb, H, Eb) / n_act
-        return jnp.sum(v) / n_act, gy, Hy
+        return self.cost_functions()[1](y)
 
     def line(self, y, dy):
-        """``t -> V(y + t dy)`` from per-contact dot products: a trial of the line search
-        costs the barriers only (``|f|^2`` and ``f_n`` are quadratic and linear in t)."""
-        nc = self.nu.shape[0]
-        fy = self._forces(y)
-        fd = (self.E @ dy).reshape(nc, 3)
-        a, b, c = jnp.sum(fy * fy, -1), 2.0 * jnp.sum(fy * fd, -1), jnp.sum(fd * fd, -1)
-        p, q = jnp.sum(fy * self.nu, -1), jnp.sum(fd * self.nu, -1)
-
-        def at(t):
-            return cost_of(a + t * (b + t * c), p + t * q, self.active, self.attached,
-                           self.mu, self.fmin, self.fmax, self.k)
-
-        return at
+        """``t -> V(y + t dy)`` from per-contact dot products (see :meth:`cost_functions`)."""
+        return self.cost_functions()[2](y, dy)
 
     def start_point(self):
         """A starting y: normal forces closest (least squares) to ``(fmin + fmax) / 2``."""
@@ -113,7 +128,7 @@ class Problem:
         rows of E are zero) do not count: their terms are constant.
         """
         nc = self.nu.shape[0]
-        f = self._forces(y)
+        f = (self.f0 + self.E @ y).reshape(nc, 3)
         r2 = jnp.sum(f * f, -1)
         moves = jnp.any(self.E.reshape(nc, -1) != 0, -1)
         tol = APEX * (self.k + jnp.sqrt(jnp.max(r2)))
