@@ -71,7 +71,9 @@ class _State:
     status: jax.Array
 
 
-def _functions(pb: Problem, rtol):
+def _iteration(pb: Problem, rtol):
+    """What a Newton step of ``pb`` uses: ``(value_grad_hessian, line, direction,
+    status_of)``, built once per problem (outside the loop)."""
     _, full, line = pb.cost_functions()
     fix = jnp.diag(jnp.where(pb.ycols, 0.0, 1.0))
 
@@ -92,15 +94,15 @@ def init_state(pb: Problem, rtol) -> _State:
     """Newton state at the start point (unbatched).
 
     The start is the best (lowest V) of two least-squares points and multiples of each that
-    are off the apex of every cone (:meth:`Problem.off_apex`; all of them if none is): the point of
-    :meth:`Problem.start_point` (normal forces only) times 1, 0, 1/4, 1/2, 2, 4, 1/16, and the point
-    of :meth:`Problem.axis_point` (whole forces on the cone axes) times 1, 1/2, 3/4, 3/2, 2, 1/4, 4,
-    1/8. Fifteen cost evaluations, each of the barriers only, against Newton steps that form
-    a Hessian: a start near the optimum's level of V saves steps of the damped phase
-    (docs/model.md, Convergence). Under a zero wrench the multiple 0 is the apex of every
-    contact; 1/16 stands in for it as a start of low forces.
+    are off the apex of every cone (:meth:`Problem.off_apex`; all of them if none is): the
+    point of :meth:`Problem.start_point` (normal forces only) times 1, 0, 1/4, 1/2, 2, 4,
+    1/16, and the point of :meth:`Problem.axis_point` (whole forces on the cone axes) times
+    1, 1/2, 3/4, 3/2, 2, 1/4, 4, 1/8. Fifteen cost evaluations, each of the barriers only,
+    against Newton steps that form a Hessian: a start near the optimum's level of V saves
+    steps of the damped phase (docs/model.md, Convergence). Under a zero wrench the multiple
+    0 is the apex of every contact; 1/16 stands in for it as a start of low forces.
     """
-    full, line, direction, status_of = _functions(pb, rtol)
+    full, line, direction, status_of = _iteration(pb, rtol)
     y_ls, y_ax = pb.start_point(), pb.axis_point()
     zero = jnp.zeros_like(y_ls)
     V0, cands = [], []
@@ -119,7 +121,7 @@ def init_state(pb: Problem, rtol) -> _State:
 
 def _stepper(pb: Problem, rtol):
     """The Newton step ``state -> state`` of one problem (see :func:`run`)."""
-    full, line, direction, status_of = _functions(pb, rtol)
+    full, line, direction, status_of = _iteration(pb, rtol)
     mult = _SHRINK ** (jnp.arange(_N_TRIALS, dtype=pb.f0.dtype) - _N_LONG)
 
     def step(st: _State) -> _State:
