@@ -139,8 +139,7 @@ class GraspDB:
         shared = lambda name, nd: (a[name] if a[name].ndim == nd else a[name][rows])  # noqa: E731
         points, mask = pick("points"), pick("mask")
         m = len(points)
-        center = pick("center") if "center" in a else objects.centroid_normals(
-            points, mask=mask)[0]
+        center = pick("center") if "center" in a else objects.centroid(points, mask)
         nq, nz = self.nq, self.nz
         S = np.broadcast_to(shared("S", 2), (m, nq, nz))
         kw = {}

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp._prepare import PAD_NORMAL
 from jaxgrasp._setup import require_float64
 
 
@@ -236,6 +237,16 @@ def inward_normals(obj, points) -> jax.Array:
     return -g / jnp.where(norm > 0, norm, 1.0) + 0.0  # + 0.0: no negative zeros
 
 
+def centroid(points, mask=None) -> jax.Array:
+    """(..., 3) the mean of the contact points (..., nc, 3), over the real ones (``mask``
+    True) when a mask is given: SynGrasp's default object centre."""
+    pts = jnp.asarray(points, jnp.float64)
+    if mask is None:
+        return jnp.mean(pts, axis=-2)
+    w = jnp.asarray(mask)[..., None].astype(jnp.float64)
+    return jnp.sum(pts * w, axis=-2) / jnp.maximum(jnp.sum(w, axis=-2), 1.0)
+
+
 def centroid_normals(points, center=None, mask=None) -> tuple[jax.Array, jax.Array]:
     """SynGrasp's default object: ``(centre, normals)``, the centre the mean of the contact
     points (or ``center``) and each normal pointing from its contact towards it.
@@ -243,17 +254,12 @@ def centroid_normals(points, center=None, mask=None) -> tuple[jax.Array, jax.Arr
     The one rule for the default normals (``Hand.grasp``, the databases). Args:
       points: (..., nc, 3). center: optional (..., 3).
       mask: optional (..., nc) bools, False for padding: the mean is over the real contacts
-        only. A contact at the centre itself (and padding) gets the normal (0, 0, 1).
+        only. A contact at the centre itself (and padding) gets the padding normal
+        ``PAD_NORMAL`` (0, 0, 1).
     """
     pts = jnp.asarray(points, jnp.float64)
-    if center is not None:
-        c = jnp.asarray(center, jnp.float64)
-    elif mask is None:
-        c = jnp.mean(pts, axis=-2)
-    else:
-        w = jnp.asarray(mask)[..., None].astype(jnp.float64)
-        c = jnp.sum(pts * w, axis=-2) / jnp.maximum(jnp.sum(w, axis=-2), 1.0)
+    c = centroid(pts, mask) if center is None else jnp.asarray(center, jnp.float64)
     d = c[..., None, :] - pts
     norm = jnp.linalg.norm(d, axis=-1, keepdims=True)
     ok = norm > 0 if mask is None else (norm > 0) & jnp.asarray(mask)[..., None]
-    return c, jnp.where(ok, d / jnp.where(ok, norm, 1.0), jnp.array([0.0, 0.0, 1.0]))
+    return c, jnp.where(ok, d / jnp.where(ok, norm, 1.0), jnp.asarray(PAD_NORMAL))

@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxgrasp._grasp import Grasp, make_grasp
 from jaxgrasp._setup import require_float64
-from jaxgrasp.objects import centroid_normals
+from jaxgrasp.objects import centroid, centroid_normals
 
 REVOLUTE, PRISMATIC = "revolute", "prismatic"
 _KINDS = {"r": REVOLUTE, "revolute": REVOLUTE, "p": PRISMATIC, "prismatic": PRISMATIC}
@@ -516,7 +516,7 @@ class Hand:
         if normals is None:
             center, normals = centroid_normals(points, center)
         elif center is None:
-            center = centroid_normals(points)[0]
+            center = centroid(points)
         center = jnp.asarray(center, dtype=jnp.float64)
         return make_grasp(
             points, normals, J, S, center=center, contact_stiffness=contact_stiffness,

@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 
+from jaxgrasp._checks import check_chunk
 from jaxgrasp._io import atomic_path
 from jaxgrasp.quality import METHODS as PGR_METHODS
 
@@ -239,8 +240,7 @@ def output_path(out, method, chunk) -> pathlib.Path:
     """Check the options that need no database; returns ``out`` as a path."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
-    if int(chunk) != chunk or chunk < 1:
-        raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+    check_chunk(chunk)
     out = pathlib.Path(out)
     if out.suffix not in SUFFIXES:
         raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")

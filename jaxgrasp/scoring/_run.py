@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from jaxgrasp._checks import check_h
 from jaxgrasp._params import DEFAULTS
 from jaxgrasp.scoring._files import (
     OutputExistsError, ResumeError, ScoreInterrupted, check_params, checkpoint_of,
@@ -54,8 +55,8 @@ def job_of(db_path, method, h, convention, chunk, params, lam) -> _Job:
     if method == "exact" and data.nc > jaxgrasp.EXACT_NC_LIMIT:
         raise ValueError(f"method: exact PGR of nc = {data.nc} padded contacts is too large "
                          "here; use h1 or h2")
-    if method == "h2" and not 1 <= h <= data.nc:
-        raise ValueError(f"h: expected an integer in [1, nc={data.nc}], got {h}")
+    if method == "h2":
+        check_h(h, data.nc)
     defaults = {**DEFAULTS, **(params or {})}
     check_params(defaults)
     stored = data.params()
