@@ -8,7 +8,9 @@ contacts and power grasps of 9 ... 15 contacts. Each (database, method) is score
 git revision REF (a temporary worktree), on a smaller database of the same layout (the old
 exact search is slow). The configurations solved per second (the results' ``n_solved``
 over the steady time) are set beside those of the exact search of the 12-contact reference
-grasp, measured in the same run.
+grasp, measured in the same run. ``--quick`` is a smoke run (tiny databases of the smallest
+contact count, the 3-contact grasp, the compilation cache in use): its numbers are not
+measurements.
 
 Usage (from the repository root):
 
@@ -31,13 +33,17 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 DATABASES = {"random": (3, 6), "power": (9, 15)}
+# --quick (a smoke run): the smallest contact count of each database, and the programs
+# read from and written to the compilation cache, so its times with compilation mean nothing
+QUICK_DATABASES = {"random": (3, 3), "power": (9, 9)}
 METHODS = {"random": ("pcr", "h2", "h1", "exact"), "power": ("pcr", "h2", "h1")}
 
 
-def _env(package_root):
+def _env(package_root, quick=False):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(package_root)
-    env["JAXGRASP_CACHE_DIR"] = "off"  # compile in every run: times are after compilation
+    if not quick:
+        env["JAXGRASP_CACHE_DIR"] = "off"  # compile in every run: times are after compilation
     return env
 
 
@@ -48,13 +54,13 @@ def make_db(package_root, path, n, nc_range, seed=0):
                    capture_output=True, cwd=pathlib.Path(path).parent)
 
 
-def score(package_root, db, out, method, timeout):
+def score(package_root, db, out, method, timeout, quick=False):
     """One ``jaxgrasp score`` run: its summary, the wall time and the configurations solved."""
     cmd = [sys.executable, "-m", "jaxgrasp", "score", str(db), "--out", str(out),
            "--method", method, "--quiet", "--overwrite"]
     t0 = time.perf_counter()
     # cwd outside both trees: ``python -m`` puts the working directory first on sys.path
-    proc = subprocess.run(cmd, env=_env(package_root), capture_output=True, text=True,
+    proc = subprocess.run(cmd, env=_env(package_root, quick), capture_output=True, text=True,
                           timeout=timeout, cwd=pathlib.Path(out).parent)
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 3):
@@ -69,13 +75,15 @@ def score(package_root, db, out, method, timeout):
     return summary, wall, solved
 
 
-def nc12_configs_per_s(repeats=3):
+def exact_configs_per_s(nc=12, repeats=3):
+    """Configurations solved per second by the exact search of the nc-contact reference grasp
+    (with the median time of ``repeats`` runs after the first)."""
     import jax
     import jaxgrasp
     from jaxgrasp import hands
 
     jaxgrasp.setup()
-    g = hands.paradigmatic().grasp(hands.reference_contacts(12))
+    g = hands.paradigmatic().grasp(hands.reference_contacts(nc))
     r = jaxgrasp.pgr(g, convention="syngrasp")
     jax.block_until_ready(r)
     times = []
@@ -98,7 +106,7 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
         trees["baseline"] = wt
     rows = []
     try:
-        for name, nc_range in DATABASES.items():
+        for name, nc_range in (QUICK_DATABASES if quick else DATABASES).items():
             size = {"this": n, "baseline": n_baseline}
             if name == "power":
                 size = {k: max(v // 10, 64) for k, v in size.items()}
@@ -109,7 +117,8 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
             for method in METHODS[name]:
                 for tree, root in trees.items():
                     db = dbs[size[tree]]
-                    summary, wall, solved = score(root, db, tmp / "res.h5", method, timeout)
+                    summary, wall, solved = score(root, db, tmp / "res.h5", method, timeout,
+                                                  quick)
                     # None (strict JSON) when one chunk gives no steady rate
                     steady = summary["steady_grasps_per_s"]
                     steady = float("nan") if steady is None else steady
@@ -125,14 +134,15 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
                                status=json.dumps(summary["status"]))
                     rows.append(row)
                     print(row, flush=True)
-        cps, t12 = nc12_configs_per_s(1 if quick else 3)
+        ref_nc = 3 if quick else 12
+        cps, t_ref = exact_configs_per_s(ref_nc, 1 if quick else 3)
     finally:
         if baseline:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
                             str(trees["baseline"])], capture_output=True)
     for row in rows:
-        row["nc12_exact_solved_per_s"] = cps
-    return rows, t12
+        row[f"nc{ref_nc}_exact_solved_per_s"] = cps
+    return rows, t_ref
 
 
 def main(argv=None):

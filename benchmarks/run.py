@@ -3,7 +3,8 @@
 Usage (from the repository root):
 
     python benchmarks/run.py            # the suite, nc = 3 ... 15 (about 20 min on 2 cores)
-    python benchmarks/run.py --quick    # a smoke run at tiny sizes
+    python benchmarks/run.py --quick    # a smoke run at tiny sizes (not measurements: it
+                                        # reads the compilation cache)
     python benchmarks/run.py --nc 12 15 --only pgr_scaling --out /tmp/bench   # a part
 
 Writes benchmarks/results/{pgr_scaling,pcr_throughput}.{md,csv,png}, ideas.{md,csv} (the
@@ -274,6 +275,7 @@ def main(argv=None):
     args.out = new_results_folder(args.out)
     if args.quick:
         ncs, sizes, args.repeats, args.scipy_sample = args.nc or [3, 4], [1, 16], 1, 3
+        jaxgrasp.enable_compilation_cache()  # a smoke run: its compile times mean nothing
     else:
         ncs, sizes = args.nc or [3, 4, 5, 6, 8, 9, 10, 12, 15], [1, 10, 100, 1000, 10000, 100000]
     (args.out / "machine.md").write_text(f"Machine: {machine()}\n")
@@ -281,9 +283,9 @@ def main(argv=None):
     if "pgr_scaling" in parts:
         pgr_scaling(ncs, args.repeats, args.scipy_sample, args.out)
     if "ideas" in parts:
-        ideas(4 if args.quick else 12, args.repeats, args.out)
+        ideas(3 if args.quick else 12, args.repeats, args.out)
     if "pcr_throughput" in parts:
-        pcr_throughput(15 if not args.quick else 4, sizes, args.repeats, args.out)
+        pcr_throughput(15 if not args.quick else 3, sizes, args.repeats, args.out)
     if "db_scoring" in parts:
         import db_scoring
 

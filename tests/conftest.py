@@ -26,7 +26,9 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
 os.environ.setdefault("JAXGRASP_CACHE_DIR", os.path.join(
     tempfile.gettempdir(), f"jaxgrasp-test-cache-{_RUN}") if _RUN else
     tempfile.mkdtemp(prefix="jaxgrasp-test-cache-"))
-jaxgrasp.setup(compilation_cache=True)  # float64 and the XLA flags, before any array
+# float64 and the XLA flags, before any array; at least two CPU devices, so that the
+# sharded paths run (and are compared with one device) in this process on any machine
+jaxgrasp.setup(cpu_devices=max(2, os.cpu_count() or 1), compilation_cache=True)
 
 REFERENCE = pathlib.Path(__file__).resolve().parent / "data" / "reference.json"
 

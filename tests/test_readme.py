@@ -14,9 +14,9 @@ looked for in its output in order.
 Slow blocks run with smaller settings: ``SMALLER`` replaces text in them before they run (and
 their promises are then not checked, since they hold for the README's settings only).
 
-Each subprocess enables the compilation cache (in a folder of this test session) with a first
-line that binds no name, so the blocks share compiled programs and a block that forgets an
-import still fails.
+Each subprocess enables the compilation cache (the test run's folder, tests/conftest.py) with
+a first line that binds no name, so the blocks share compiled programs with each other and
+with the rest of the run, and a block that forgets an import still fails.
 """
 
 from __future__ import annotations
@@ -111,17 +111,12 @@ def _check_promises(code, output, where):
                         f"\noutput:\n{output}")
 
 
-def _python(code, cache, timeout):
-    env = dict(os.environ, JAXGRASP_CACHE_DIR=str(cache))
+def _python(code, timeout):
+    assert os.environ.get("JAXGRASP_CACHE_DIR"), "tests/conftest.py sets the run's cache"
     r = subprocess.run([sys.executable, "-c", PRELUDE + code], capture_output=True, text=True,
-                       env=env, timeout=timeout, cwd=README.parent)
+                       timeout=timeout, cwd=README.parent)
     assert r.returncode == 0, f"exit {r.returncode}\n{r.stdout}\n{r.stderr}"
     return r.stdout
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
 
 
 def test_parser():
@@ -140,17 +135,17 @@ def test_parser():
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("i", range(len(BLOCKS)))
-def test_block_alone(i, cache):
+def test_block_alone(i):
     code, smaller = _smaller(BLOCKS[i])
     if _needs_mujoco(code) and not _have_mujoco():
         pytest.skip("needs the mujoco extra")
-    output = _python(code, cache, timeout=540)
+    output = _python(code, timeout=540)
     if not smaller:
         _check_promises(code, output, f"README block {i}")
 
 
 @pytest.mark.timeout(900)
-def test_blocks_in_order(cache):
+def test_blocks_in_order():
     parts, checked = [], {}
     for i, block in enumerate(BLOCKS):
         code, smaller = _smaller(block)
@@ -159,7 +154,7 @@ def test_blocks_in_order(cache):
         parts.append(f"print({MARK.format(i)!r}, flush=True)\n{code}")
         if not smaller:
             checked[i] = code
-    output = _python("\n".join(parts), cache, timeout=840)
+    output = _python("\n".join(parts), timeout=840)
     pieces = re.split(r"^<<< README block (\d+) >>>$", output, flags=re.M)
     outputs = {int(k): text for k, text in zip(pieces[1::2], pieces[2::2])}
     for i, code in checked.items():

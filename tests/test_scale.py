@@ -75,6 +75,10 @@ def test_chunked_equals_unchunked(hand):
 
 
 def test_benchmark_smoke(tmp_path):
+    """benchmarks/run.py --quick runs every part of the suite and writes what it promises."""
+    import csv
+    import json
+
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick",
                           "--nc", "3", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=900, cwd=ROOT)
@@ -84,3 +88,24 @@ def test_benchmark_smoke(tmp_path):
             assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
     table = (tmp_path / "pgr_scaling.md").read_text()
     assert "Machine:" in table and "24.75" in table
+
+    def rows(name):
+        with open(tmp_path / f"{name}.csv") as f:
+            return list(csv.DictReader(f))
+
+    # the search's ideas change the time, never the answer
+    ideas = rows("ideas")
+    assert len(ideas) == 2 * len({r["devices"] for r in ideas}) >= 2
+    assert len({(r["value"], r["states"], r["status"]) for r in ideas}) == 1
+    assert ideas[0]["status"] == "CONVERGED"
+    # every method on both example databases, every grasp scored: converged, or infeasible
+    # (H1's free contacts may leave no configuration of a grasp feasible)
+    db = rows("db_scoring")
+    assert [(r["database"].split()[0], r["method"]) for r in db] == [
+        ("random", m) for m in ("pcr", "h2", "h1", "exact")] + [
+        ("power", m) for m in ("pcr", "h2", "h1")]
+    for r in db:
+        status = json.loads(r["status"])
+        assert sum(status.values()) == int(r["grasps"]) and status["CONVERGED"] > 0, r
+        assert set(status) <= {"CONVERGED", "INFEASIBLE"}, r
+        assert float(r["nc3_exact_solved_per_s"]) > 0

@@ -1,10 +1,5 @@
 """The exact search: bound pruning is exact, devices agree, no LAPACK in the engine."""
 
-import os
-import pathlib
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,9 +9,6 @@ import jaxgrasp
 from jaxgrasp import _configuration, _pgr, _prepare, _search
 from jaxgrasp import _newton
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched, thin_qr
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
 
 def _all_states(nc):
     idx = np.arange(3**nc)
@@ -154,46 +146,29 @@ def test_engine_calls_no_lapack(ref_grasps):
             assert f"= {name}[" not in text and f"= {name} " not in text, name
 
 
-_DEVICES = r"""
-import jax, jax.numpy as jnp, numpy as np
-import jaxgrasp
-from jaxgrasp import hands
-jaxgrasp.setup()
-assert len(jax.local_devices()) == 2, jax.local_devices()
-h = hands.paradigmatic()
-g = h.grasp(hands.reference_contacts(5))
-for method, conv in [("exact", "paper"), ("exact", "syngrasp"), ("h1", "syngrasp"),
-                     ("h2", "paper")]:
-    if True:
+def test_two_host_devices_agree_with_one(ref_grasps):
+    """Candidates and grasp batches shard over two CPU devices; results are identical."""
+    assert len(jax.local_devices()) >= 2, jax.local_devices()  # conftest: at least 2
+    g = ref_grasps[4]  # 81 candidates split over the devices, 4 H2 subsets
+    for method, conv in [("exact", "paper"), ("exact", "syngrasp"), ("h1", "syngrasp"),
+                         ("h2", "paper")]:
         a = jaxgrasp.pgr(g, method=method, convention=conv, devices=1)
         b = jaxgrasp.pgr(g, method=method, convention=conv, devices=2)
         assert a.states.tolist() == b.states.tolist(), (method, conv)
         assert float(a.value) == float(b.value), (method, conv, float(a.value), float(b.value))
         assert int(a.status) == int(b.status) == 0
-n = 5
-gb = g.broadcast(n)
-gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
-a = jaxgrasp.pgr(gb, devices=1)
-b = jaxgrasp.pgr(gb, devices=2)
-assert np.array_equal(np.asarray(a.states), np.asarray(b.states))
-# the best configurations are re-solved (differentiably) as one batch in programs compiled
-# for 1 and 2 devices: the last bits may differ
-np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-12, atol=0)
-a = jaxgrasp.pcr(gb, devices=1, chunk=2)
-b = jaxgrasp.pcr(gb, devices=2, chunk=2)
-# differently composed batches round differently in the last bits
-np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-12, atol=0)
-np.testing.assert_allclose(np.asarray(a.lam), np.asarray(b.lam), rtol=0, atol=1e-12)
-assert np.array_equal(np.asarray(a.status), np.asarray(b.status))
-print("ok")
-"""
-
-
-def test_two_host_devices_agree_with_one():
-    """Candidates and grasp batches shard over two CPU devices; results are identical."""
-    env = dict(os.environ, JAXGRASP_CPU_DEVICES="2")
-    env.pop("XLA_FLAGS", None)
-    out = subprocess.run([sys.executable, "-c", _DEVICES], capture_output=True, text=True,
-                         timeout=900, env=env, cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().endswith("ok")
+    n = 5
+    gb = g.broadcast(n)
+    gb = gb.replace(J=gb.J * (1 + 0.05 * jnp.arange(n, dtype=jnp.float64))[:, None, None])
+    a = jaxgrasp.pgr(gb, devices=1)
+    b = jaxgrasp.pgr(gb, devices=2)
+    assert np.array_equal(np.asarray(a.states), np.asarray(b.states))
+    # the best configurations are re-solved (differentiably) as one batch in programs
+    # compiled for 1 and 2 devices: the last bits may differ
+    np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-12, atol=0)
+    a = jaxgrasp.pcr(gb, devices=1, chunk=2)
+    b = jaxgrasp.pcr(gb, devices=2, chunk=2)
+    # differently composed batches round differently in the last bits
+    np.testing.assert_allclose(np.asarray(a.value), np.asarray(b.value), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(np.asarray(a.lam), np.asarray(b.lam), rtol=0, atol=1e-12)
+    assert np.array_equal(np.asarray(a.status), np.asarray(b.status))
