@@ -1,11 +1,12 @@
 """Batched scoring at scale: no deadlock at batch >= 2048, chunked == unchunked, smoke bench."""
 
+import csv
+import json
 import os
 import pathlib
 import subprocess
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -76,9 +77,6 @@ def test_chunked_equals_unchunked(hand):
 
 def test_benchmark_smoke(tmp_path):
     """benchmarks/run.py --quick runs every part of the suite and writes what it promises."""
-    import csv
-    import json
-
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick",
                           "--nc", "3", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=900, cwd=ROOT)

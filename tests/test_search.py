@@ -149,7 +149,7 @@ def test_engine_calls_no_lapack(ref_grasps):
 def test_two_host_devices_agree_with_one(ref_grasps):
     """Candidates and grasp batches shard over two CPU devices; results are identical."""
     assert len(jax.local_devices()) >= 2, jax.local_devices()  # conftest: at least 2
-    g = ref_grasps[4]  # 81 candidates split over the devices, 4 H2 subsets
+    g = ref_grasps[5]  # as in the pruning tests above: the default-device programs are shared
     for method, conv in [("exact", "paper"), ("exact", "syngrasp"), ("h1", "syngrasp"),
                          ("h2", "paper")]:
         a = jaxgrasp.pgr(g, method=method, convention=conv, devices=1)
