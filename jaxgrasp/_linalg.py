@@ -24,17 +24,28 @@ def safe_sqrt(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
+#: :func:`spd_solve` is unrolled up to this many unknowns and a loop above: the unrolled
+#: form has ~n^3/3 scalar operations, each compiled on its own, in every copy of the Newton
+#: step of a program (24 synergies: most of a search's compile time), the loop's compiled
+#: size does not grow with n; up to here the unrolled form runs faster (docs/performance.md)
+UNROLL_MAX = 8
+
+
 def spd_solve(H, g, rel_shift=1e-13):
     """Solve ``(H + rho I) x = g`` for a small symmetric PSD H (n, n) and a vector g (n,).
 
     ``rho = rel_shift * max(diag H)``; the pivots are floored at rho, so a matrix singular to
-    working precision still gives a finite answer. Unrolled over scalars: meant for the
-    Newton system (n = number of synergies), where it vectorises across the batch.
+    working precision still gives a finite answer. Meant for the Newton system (n = number
+    of synergies): unrolled over scalars up to ``UNROLL_MAX`` unknowns, where it vectorises
+    across the batch, else the elimination loop of :func:`spd_solve_many_batched`.
     """
     n = H.shape[-1]
     if n == 0:
         return g
     rho = rel_shift * jnp.max(jnp.diag(H)) + 1e-300
+    if n > UNROLL_MAX:
+        A = H + rho * jnp.eye(n, dtype=H.dtype)
+        return spd_solve_many_batched(A[None], g[None, :, None], floor=rho)[0, :, 0]
     L = [[None] * n for _ in range(n)]
     for j in range(n):
         d = H[j, j] + rho - sum(L[j][p] * L[j][p] for p in range(j))
@@ -56,8 +67,9 @@ def spd_solve_many(A, B):
     return spd_solve_many_batched(A[None], B[None])[0]
 
 
-def spd_solve_many_batched(A, B):
-    """Solve ``A X = B`` for a batch of symmetric positive definite A (b, n, n), B (b, n, m).
+def spd_solve_many_batched(A, B, floor=None):
+    """Solve ``A X = B`` for a batch of symmetric positive definite A (b, n, n), B (b, n, m);
+    ``floor``: a least pivot (a scalar), or None.
 
     Gaussian elimination without pivoting (stable for SPD matrices): one rank-1 update of
     the whole matrix per column, then back substitution, both as ``fori_loop`` s over the
@@ -76,12 +88,16 @@ def spd_solve_many_batched(A, B):
         A, B = AB
         piv = lax.dynamic_index_in_dim(A, j, 0, keepdims=False)  # row j: (n, b)
         pj = lax.dynamic_index_in_dim(piv, j, 0, keepdims=False)  # (b,)
+        if floor is not None:
+            pj = jnp.maximum(pj, floor)
         c = jnp.where(rows > j, lax.dynamic_index_in_dim(A, j, 1, keepdims=False) / pj, 0.0)
         rb = lax.dynamic_index_in_dim(B, j, 0, keepdims=False)  # (m, b)
         return A - c[:, None, :] * piv[None], B - c[:, None, :] * rb[None]
 
     A, B = lax.fori_loop(0, n, eliminate, (A, B))
     d = jnp.diagonal(A, axis1=0, axis2=1).T  # (n, b)
+    if floor is not None:
+        d = jnp.maximum(d, floor)
 
     def substitute(k, X):
         i = n - 1 - k

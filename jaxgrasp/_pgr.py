@@ -1,23 +1,55 @@
-"""The PGR of a batch of grasps: candidates, sweeps over the bound bands, devices, the
-differentiable re-solve of each grasp's best, and the two compiled entry programs."""
+"""The PGR search of a batch of grasps: candidates, sweeps over the bound bands, devices, and
+the two compiled search programs.
+
+A search program returns each grasp's best configuration and its counts (:class:`Searched`);
+the caller re-solves the best configurations differentiably with the program of one
+configuration per grasp (``_configuration.quality_batched``, the PCR's program for the same
+batch), and :func:`searched_result` joins the two. Two programs instead of one: the search
+program does not contain a second Newton solver (a third of its compile time), and the
+re-solve is shared with the PCR (and with H1, which starts from the PCR)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxgrasp._configuration import solve_per_grasp
 from jaxgrasp._prepare import prepare, with_inverse_stiffness
-from jaxgrasp._result import QualityResult, quality_result
+from jaxgrasp._result import QualityResult, Status
 from jaxgrasp._search import (
     BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Candidates, Found,
     SearchOptions, bands, least_bounds, merge, search,
 )
 from jaxgrasp._sharding import per_device
 from jaxgrasp._states import DETACHED, SLIDING, decode_free
+
+
+class Searched(NamedTuple):
+    """Each grasp's search (every field (n, ...) for n grasps): its best configuration
+    ``states`` (nc,) (the first candidate when none was solved), the counts of
+    :class:`QualityResult`, and ``in_doubt``: whether an unconverged candidate could still
+    reach the best value."""
+
+    states: jax.Array
+    n_configurations: jax.Array
+    n_solved: jax.Array
+    n_feasible: jax.Array
+    n_unconverged: jax.Array
+    in_doubt: jax.Array
+
+
+def searched_result(res: QualityResult, found: Searched) -> QualityResult:
+    """The PGR result: ``res``, the re-solve of the best configurations (one per grasp),
+    with the search's counts; CONVERGED becomes UNCONVERGED_CANDIDATES where in doubt."""
+    status = jnp.where((res.status == Status.CONVERGED) & found.in_doubt,
+                       Status.UNCONVERGED_CANDIDATES, res.status).astype(jnp.int32)
+    return dataclasses.replace(res, status=status, n_configurations=found.n_configurations,
+                       n_solved=found.n_solved, n_feasible=found.n_feasible,
+                       n_unconverged=found.n_unconverged)
 
 
 def candidates(nc, table, free, mask) -> Candidates:
@@ -43,7 +75,7 @@ def candidates(nc, table, free, mask) -> Candidates:
 
 
 def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
-              n_active=None) -> QualityResult:
+              n_active=None) -> Searched:
     """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
 
     The sweeps (bands of the V bound) run one after the other; in each, every device
@@ -54,15 +86,15 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
     n = grasp.points.shape[0]
     found = Found.nothing(n)
 
-    # what the sweeps share, once per grasp; the search itself is not differentiated (the
-    # gradient of PGR is that of its best configuration, the states held fixed)
-    sgrasp, sparams = lax.stop_gradient((grasp, params))
+    # what the sweeps share, once per grasp; the search is not differentiated (the gradient
+    # of PGR is that of its best configuration, the states held fixed: the re-solve's)
+    grasp, params = lax.stop_gradient((grasp, params))
     # per-state tables pay off only when every candidate shares them (one grasp)
-    pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=n == 1))(sgrasp, sparams)
+    pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=n == 1))(grasp, params)
     if n_active is not None and n > 1:
         pre = with_inverse_stiffness(pre)
     bounds = jax.vmap(least_bounds)(pre)
-    shared = (pre, bounds, sparams, free, mask, table)
+    shared = (pre, bounds, params, free, mask, table)
     opts = SearchOptions(
         chunk=chunk, prune=prune,
         solve_chunk=min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK),
@@ -95,12 +127,11 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
 
     found = lax.fori_loop(0, N_BANDS, step, found)
 
-    # the best configurations re-solved differentiably, one compacted solve for the batch
     cands = candidates(nc, table, free, mask)
     best = jax.vmap(cands.gen)(jnp.arange(n), jnp.where(found.n_solved > 0, found.best_i, 0))
-    sol = solve_per_grasp(grasp, params, best, convention)
-    return jax.vmap(quality_result)(sol, best, cands.count, found.n_solved, found.n_feas,
-                                    found.n_unconv, found.unconv_ub >= found.best_v)
+    return Searched(states=best, n_configurations=cands.count, n_solved=found.n_solved,
+                    n_feasible=found.n_feas, n_unconverged=found.n_unconv,
+                    in_doubt=found.unconv_ub >= found.best_v)
 
 
 @functools.partial(jax.jit,

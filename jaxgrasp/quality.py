@@ -16,7 +16,7 @@ from jaxgrasp._checks import check_chunk, check_h, check_states, checked_params,
 from jaxgrasp._configuration import basis_one, quality_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
-from jaxgrasp._pgr import pgr_enumerate, pgr_table
+from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
 from jaxgrasp._prepare import all_attached, flatten, unflatten
 from jaxgrasp._result import QualityResult, SmoothResult
 from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
@@ -150,9 +150,9 @@ def pgr(
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, h))
         # each H2 candidate is solved on its h attached contacts (the others are detached)
-        res = stored_program(pgr_table, (flat, fparams, table, mask), convention=convention,
-                             chunk=min(chunk, table.shape[0]), prune=bool(prune),
-                             n_dev=n_dev, n_active=h if h < nc else None)
+        found = stored_program(pgr_table, (flat, fparams, table, mask), convention=convention,
+                               chunk=min(chunk, table.shape[0]), prune=bool(prune),
+                               n_dev=n_dev, n_active=h if h < nc else None)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
@@ -160,15 +160,25 @@ def pgr(
             pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask)),
                                      convention=convention, chunk=1024, n_dev=n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
-            free = h1_free_contacts(lam, flat.normals, fparams.mu, convention, float(eta_deg))
-            if not isinstance(free, jax.core.Tracer):
-                # the PCR's output is sharded over the devices; uncommitted like the exact
-                # search's inputs, H1 shares its compiled program
-                free = jnp.asarray(jax.device_get(free))
-        res = stored_program(pgr_enumerate, (flat, fparams, free, mask),
-                             convention=convention, chunk=min(chunk, 3**nc),
-                             prune=bool(prune), n_dev=n_dev)
-    return unflatten(res, batch)
+            free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
+                                                 float(eta_deg)))
+        found = stored_program(pgr_enumerate, (flat, fparams, free, mask),
+                               convention=convention, chunk=min(chunk, 3**nc),
+                               prune=bool(prune), n_dev=n_dev)
+    # the best configurations re-solved differentiably: the PCR's program (chunk and all)
+    res = stored_program(quality_batched, (flat, fparams, _uncommitted(found.states)),
+                         convention=convention, chunk=1024, n_dev=n_dev)
+    return unflatten(searched_result(res, found), batch)
+
+
+def _uncommitted(x):
+    """A program's output as a fresh input for the next program: the output may be sharded
+    over the devices (or committed to one); uncommitted, like the inputs of a direct call,
+    the next program is the one compiled for those (H1 shares the exact search's, PGR's
+    re-solve the PCR's). Traced values (under jit, grad, vmap) pass through."""
+    if isinstance(x, jax.core.Tracer):
+        return x
+    return jnp.asarray(jax.device_get(x))
 
 
 def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature,

@@ -163,6 +163,26 @@ def test_no_recompile(ref_grasps):
     assert "jit(quality_batched)" in seen.names
 
 
+def test_pgr_resolves_its_best_with_the_pcr_program(ref_grasps):
+    """The search program returns the best configuration; its re-solve is the program of one
+    configuration per grasp, the PCR's: compiled once for both, and the PGR equals the
+    quality of its best configuration to the last bit."""
+    from jaxgrasp._cache import count_compilations, release_stored_programs
+
+    g = ref_grasps[4].replace(points=ref_grasps[4].points * 1.02)
+    jax.clear_caches()
+    release_stored_programs()
+    jaxgrasp.pcr(g)
+    with count_compilations() as seen:
+        r = jaxgrasp.pgr(g, method="h2")
+    assert "jit(pgr_table)" in seen.names
+    assert "jit(quality_batched)" not in seen.names
+    best = jaxgrasp.configuration_quality(g, r.states)
+    for name in ("value", "lam", "y", "cost", "n_steps"):
+        np.testing.assert_array_equal(getattr(r, name), getattr(best, name))
+    assert int(r.status) == int(best.status) == jaxgrasp.Status.CONVERGED
+
+
 def test_exact_and_h1_share_one_compiled_search(ref_grasps):
     from jaxgrasp._cache import count_compilations, release_stored_programs
 

@@ -8,7 +8,9 @@ import pytest
 import jaxgrasp
 from jaxgrasp import _configuration, _pgr, _prepare, _search
 from jaxgrasp import _newton
-from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched, thin_qr
+from jaxgrasp._linalg import (
+    UNROLL_MAX, spd_solve, spd_solve_many, spd_solve_many_batched, thin_qr,
+)
 
 def _all_states(nc):
     idx = np.arange(3**nc)
@@ -80,6 +82,22 @@ def test_batched_elimination_matches_numpy():
     np.testing.assert_allclose(X, np.linalg.solve(S, b), rtol=1e-10, atol=1e-12)
     one = np.asarray(spd_solve_many(jnp.asarray(S[2]), jnp.asarray(b[2])))
     np.testing.assert_allclose(X[2], one, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [3, UNROLL_MAX, UNROLL_MAX + 1, 24])
+def test_newton_system_solve_both_forms(n):
+    """spd_solve, unrolled up to UNROLL_MAX unknowns and a loop above, solves the shifted
+    system, and a singular matrix still gives a finite answer (the pivots floored at rho)."""
+    rng = np.random.default_rng(n)
+    C = rng.normal(size=(n + 2, n))
+    H, g = C.T @ C, rng.normal(size=n)
+    rho = 1e-13 * np.max(np.diag(H)) + 1e-300
+    x = np.asarray(jax.vmap(spd_solve)(jnp.asarray(H)[None], jnp.asarray(g)[None]))[0]
+    np.testing.assert_allclose(x, np.linalg.solve(H + rho * np.eye(n), g), rtol=1e-9)
+    singular = np.zeros((n, n))
+    singular[0, 0] = 2.0
+    x = np.asarray(spd_solve(jnp.asarray(singular), jnp.ones(n)))
+    assert np.all(np.isfinite(x)) and x[0] == pytest.approx(0.5)
 
 
 def _problems(grasp, n=48, seed=0):
