@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxgrasp._prepare import prepare, with_inverse_stiffness
-from jaxgrasp._result import QualityResult, Status
+from jaxgrasp._result import QualityResult, doubted
 from jaxgrasp._search import (
     BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Candidates, Found,
     SearchOptions, bands, least_bounds, merge, search,
@@ -45,11 +45,10 @@ class Searched(NamedTuple):
 def searched_result(res: QualityResult, found: Searched) -> QualityResult:
     """The PGR result: ``res``, the re-solve of the best configurations (one per grasp),
     with the search's counts; CONVERGED becomes UNCONVERGED_CANDIDATES where in doubt."""
-    status = jnp.where((res.status == Status.CONVERGED) & found.in_doubt,
-                       Status.UNCONVERGED_CANDIDATES, res.status).astype(jnp.int32)
-    return dataclasses.replace(res, status=status, n_configurations=found.n_configurations,
-                       n_solved=found.n_solved, n_feasible=found.n_feasible,
-                       n_unconverged=found.n_unconverged)
+    return dataclasses.replace(res, status=doubted(res.status, found.in_doubt),
+                               n_configurations=found.n_configurations,
+                               n_solved=found.n_solved, n_feasible=found.n_feasible,
+                               n_unconverged=found.n_unconverged)
 
 
 def candidates(nc, table, free, mask) -> Candidates:

@@ -110,18 +110,20 @@ class SmoothResult:
     n_unconverged: jax.Array
 
 
-def quality_result(sol: Solution, states, n_conf, n_solved, n_feas, n_unconv,
-                   in_doubt=None) -> QualityResult:
-    """The result of a search whose best configuration ``states`` solved to ``sol``;
-    ``in_doubt`` (default: any unconverged candidate) turns CONVERGED into
-    UNCONVERGED_CANDIDATES."""
-    if in_doubt is None:
-        in_doubt = n_unconv > 0
-    status = jnp.where((sol.status == Status.CONVERGED) & in_doubt,
-                       Status.UNCONVERGED_CANDIDATES, sol.status).astype(jnp.int32)
+def doubted(status, in_doubt):
+    """``status`` with CONVERGED turned into UNCONVERGED_CANDIDATES where ``in_doubt`` (an
+    unconverged candidate could still beat the best)."""
+    return jnp.where((status == Status.CONVERGED) & in_doubt,
+                     Status.UNCONVERGED_CANDIDATES, status).astype(jnp.int32)
+
+
+def quality_result(sol: Solution, states, n_conf, n_solved, n_feas,
+                   n_unconv) -> QualityResult:
+    """The result of configurations ``states`` solved to ``sol``; CONVERGED becomes
+    UNCONVERGED_CANDIDATES if any candidate did not converge (:func:`doubted`)."""
     return QualityResult(
         value=sol.value, states=states, lam=sol.lam, y=sol.y, cost=sol.cost,
-        status=status, n_steps=sol.n_steps, decrement=sol.decrement,
+        status=doubted(sol.status, n_unconv > 0), n_steps=sol.n_steps, decrement=sol.decrement,
         grad_norm=sol.grad_norm, n_configurations=n_conf, n_solved=n_solved,
         n_feasible=n_feas, n_unconverged=n_unconv,
     )
