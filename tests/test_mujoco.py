@@ -201,3 +201,54 @@ def test_shadow_hand_power_grasp():
     np.testing.assert_allclose(np.diag(grasp.Kq), [kp[j] for j in shadow.joint_names])
     depth = np.sum((np.asarray(grasp.center) - np.asarray(grasp.points)) * grasp.normals, 1)
     assert np.all(depth > 0.02)
+
+
+@pytest.mark.timeout(120)
+def test_a_stored_grasp_replays_to_the_simulated_grasp(ability, ability_grasp):
+    grasp, info, _ = ability_grasp
+    assert info.object_pose.shape == (7,) and info.qpos.shape == (ability.nq,)
+    g, ri = jgm.grasps_from_qpos(ability, BALL, info.object_pose, info.qpos, **PALM_UP)
+    assert ri.bodies == info.bodies and g.nc == grasp.nc
+    # the same contacts at rest: the points within 0.5 mm (merging is weighted by the
+    # normal forces, which are those of the state at rest), the normals within 2 degrees
+    np.testing.assert_allclose(np.asarray(g.points), np.asarray(grasp.points), atol=5e-4)
+    cos = np.sum(np.asarray(g.normals) * np.asarray(grasp.normals), axis=-1)
+    assert np.all(cos > np.cos(np.deg2rad(2.0))), cos
+    np.testing.assert_allclose(np.asarray(g.w), np.asarray(grasp.w), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.S), np.asarray(grasp.S), atol=1e-9)
+    # (pos, quat) pairs and batches; a bad posture in a batch is flagged, the others go on
+    g2, _ = jgm.grasps_from_qpos(ability, BALL, (info.object_pose[:3], info.object_pose[3:]),
+                                 info.qpos, **PALM_UP)
+    np.testing.assert_array_equal(np.asarray(g2.points), np.asarray(g.points))
+    bad = np.where(np.arange(ability.nq) == 0, np.nan, info.qpos)
+    res = jgm.grasps_from_qpos(ability, BALL, np.stack([info.object_pose] * 2),
+                               np.stack([info.qpos, bad]), **PALM_UP)
+    assert res.held.tolist() == [True, False] and "qpos" in res.info[1].reason
+    np.testing.assert_array_equal(np.asarray(res.grasps[0].points), np.asarray(g.points))
+    with pytest.raises(ValueError, match="qpos"):
+        jgm.grasps_from_qpos(ability, BALL, info.object_pose, info.qpos[:3])
+    with pytest.raises(ValueError, match="object_pose"):
+        jgm.grasps_from_qpos(ability, BALL, info.object_pose[:3], info.qpos)
+
+
+@pytest.mark.timeout(120)
+def test_hold_levels_label_by_pushing(ability, ability_grasp):
+    _, info, _ = ability_grasp
+    light = jgm.hold_levels(ability, BALL, info.object_pose, info.qpos, torques=False)
+    assert light.force.shape == (6,) and np.all(np.isfinite(light.force))
+    assert np.all((light.force == 0) | ((light.force >= 0.25) & (light.force <= 10.0)))
+    assert not np.any(light.torque) and light.unstable == 0
+    assert light.success == bool(np.all(light.force >= 1)) and light.torque_arm == 0.02
+    # the Shadow hand's power grasp of the README: the same grip on heavier balls holds
+    # fewer weights (a push in units of the weight grows with the mass) in every direction
+    shadow = jgm.load_hand("shadow")
+    ball = jgm.GraspObject("sphere", (0.03,), mass=0.1, pos=(0.005, -0.045, 0.09))
+    _, sinfo = jgm.grasp_from_sim(shadow, ball)
+    levels = [jgm.hold_levels(shadow, ball.replace(mass=m), sinfo.object_pose, sinfo.qpos)
+              for m in (0.5, 2.0)]
+    assert levels[0].success and not levels[1].success
+    for kind in ("force", "torque"):
+        a, b = getattr(levels[0], kind), getattr(levels[1], kind)
+        assert np.all(b <= a) and np.sum(b) < np.sum(a), (kind, a, b)
+    with pytest.raises(ValueError, match="max_level"):
+        jgm.hold_levels(ability, BALL, info.object_pose, info.qpos, max_level=0.5)

@@ -40,23 +40,32 @@ from jaxgrasp.mujoco._extract import (
 from jaxgrasp.mujoco._presets import (
     DEFAULT_CONTACT_STIFFNESS, DEFAULT_JOINT_STIFFNESS, HAND_NAMES, SimHand, load_hand,
 )
+from jaxgrasp.mujoco._replay import (
+    DIRECTION_NAMES, HoldLevels, bounding_radius, grasps_from_qpos, hold_levels, stored_scene,
+)
 from jaxgrasp.mujoco._simulate import GraspObject, PoseInfo, simulate_grasp
 
 __all__ = [
     "DEFAULT_CONTACT_STIFFNESS",
     "DEFAULT_JOINT_STIFFNESS",
+    "DIRECTION_NAMES",
     "HAND_NAMES",
     "GraspObject",
+    "HoldLevels",
     "SimHand",
     "PoseInfo",
     "SimGrasps",
     "actuation_matrix",
+    "bounding_radius",
     "contact_jacobian",
     "equality_rows",
     "grasp_from_sim",
+    "grasps_from_qpos",
     "grasps_from_sim",
     "hand_contacts",
+    "hold_levels",
     "joint_stiffness",
     "load_hand",
     "simulate_grasp",
+    "stored_scene",
 ]

@@ -229,6 +229,20 @@ def grasp_from_sim(hand: SimHand, obj: GraspObject, *, gravity=None, S=None, syn
         raise ValueError("S and synergies: give at most one")
     model, data, oid, info = simulate_grasp(hand, obj, gravity=gravity, **sim_kwargs)
     mujoco.mj_forward(model, data)
+    return grasp_at(model, data, oid, hand, info, S=S, synergies=synergies, Kq=Kq,
+                    contact_stiffness=contact_stiffness,
+                    default_joint_stiffness=default_joint_stiffness,
+                    merge_radius=merge_radius, merge_angle_deg=merge_angle_deg)
+
+
+def grasp_at(model, data, oid: int, hand: SimHand, info: PoseInfo, *, S=None, synergies=None,
+             Kq=None, contact_stiffness=DEFAULT_CONTACT_STIFFNESS,
+             default_joint_stiffness: float = DEFAULT_JOINT_STIFFNESS,
+             merge_radius: float = 0.005, merge_angle_deg: float = 20.0):
+    """The Grasp of a scene's current state (forward quantities computed) and ``info`` with
+    its contact details; see :func:`grasp_from_sim` for the arguments."""
+    if S is not None and synergies is not None:
+        raise ValueError("S and synergies: give at most one")
     points, normals, bodies, forces, n_raw = hand_contacts(
         model, data, oid, merge_radius=merge_radius, merge_angle_deg=merge_angle_deg)
     names = tuple(model.body(int(b)).name for b in bodies)

@@ -95,6 +95,9 @@ class PoseInfo:
       bodies: the hand bodies of the Grasp's contacts, in contact order.
       qpos: (nq,) the hand's joint positions at the end.
       normal_forces: (n_contacts,) MuJoCo's normal force per merged contact, N.
+      object_pose: (7,) the object's final position and orientation quaternion (w, x, y, z)
+        in the world frame; with ``qpos`` it is the grasp's stored form
+        (:func:`grasps_from_qpos`).
     """
 
     held: bool
@@ -106,6 +109,7 @@ class PoseInfo:
     bodies: tuple[str, ...] = ()
     qpos: np.ndarray | None = None
     normal_forces: np.ndarray | None = None
+    object_pose: np.ndarray | None = None
 
 
 def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
@@ -141,29 +145,8 @@ def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
     dt = model.opt.timestep
     n_close, n_settle, n_hold = (max(1, int(round(t / dt))) for t in
                                  (close_time, settle_time, hold_time))
-    ramp = max(1, int(0.6 * n_close))
     mujoco.mj_forward(model, data)
-    acts = np.array([model.actuator(a).id for a in hand.actuator_names], int)
-    servo = np.array([is_position(model, a) for a in acts], bool)
-    length0 = data.actuator_length[acts].copy()
-    # torque motors track the same ramp with a saturated PD law: kp saturates at 0.05 of
-    # error, kd critically damps the actuator's effective inertia 1 / (m^T M^-1 m), capped
-    # for the explicit integration of the control (kd dt / m_eff <= 0.5)
-    moment = dense_moment(model, data)[acts]
-    minv_m = np.zeros_like(moment)
-    if len(acts):
-        mujoco.mj_solveM(model, data, minv_m, moment)
-    m_eff = 1.0 / np.maximum(np.sum(moment * minv_m, axis=1), 1e-300)
-    effort = np.abs(hand.close_effort)
-    kp = effort / 0.05
-    kd = np.minimum(2.0 * np.sqrt(kp * m_eff), 0.5 * m_eff / dt)
-
-    def control(k):
-        ref = length0 + min(1.0, (k + 1) / ramp) * (hand.close_target - length0)
-        err = ref - data.actuator_length[acts]
-        torque = np.clip(kp * err - kd * data.actuator_velocity[acts], -effort, effort)
-        data.ctrl[acts] = np.where(servo, ref, torque)
-
+    control = Drive(hand, model, data, ramp=max(1, int(0.6 * n_close)))
     for k in range(n_close):
         control(k)
         mujoco.mj_step(model, data)
@@ -189,10 +172,54 @@ def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
     else:
         reason = ""
     info = PoseInfo(held=not reason, reason=reason, displacement=disp, n_raw_contacts=0,
-                    n_contacts=0, n_steps=steps,
-                    qpos=np.array([data.qpos[model.jnt_qposadr[model.joint(j).id]]
-                                   for j in hand.joint_names]))
+                    n_contacts=0, n_steps=steps, qpos=hand_qpos(model, data, hand),
+                    object_pose=object_pose(model, data, oid))
     return model, data, oid, info
+
+
+class Drive:
+    """The closing controller of a hand in a scene: ``drive(k)`` sets the controls of step k.
+
+    The actuator references ramp linearly from the actuator lengths at construction to
+    ``hand.close_target`` over ``ramp`` steps and then stay there. Position servos get the
+    reference as their control; torque motors track it with a PD law saturated at
+    ``hand.close_effort`` (they squeeze with that torque once the object stops them): kp
+    saturates at 0.05 of error, kd critically damps the actuator's effective inertia
+    ``1 / (m^T M^-1 m)`` at construction, capped for the explicit integration of the
+    control (``kd dt / m_eff <= 0.5``). Needs ``data``'s forward quantities."""
+
+    def __init__(self, hand: SimHand, model, data, ramp: int = 1):
+        self.data, self.ramp = data, max(1, int(ramp))
+        self.acts = np.array([model.actuator(a).id for a in hand.actuator_names], int)
+        self.servo = np.array([is_position(model, a) for a in self.acts], bool)
+        self.length0 = data.actuator_length[self.acts].copy()
+        self.target = np.asarray(hand.close_target, float)
+        moment = dense_moment(model, data)[self.acts]
+        minv_m = np.zeros_like(moment)
+        if len(self.acts):
+            mujoco.mj_solveM(model, data, minv_m, moment)
+        m_eff = 1.0 / np.maximum(np.sum(moment * minv_m, axis=1), 1e-300)
+        self.effort = np.abs(hand.close_effort)
+        self.kp = self.effort / 0.05
+        self.kd = np.minimum(2.0 * np.sqrt(self.kp * m_eff), 0.5 * m_eff / model.opt.timestep)
+
+    def __call__(self, k: int) -> None:
+        d, a = self.data, self.acts
+        ref = self.length0 + min(1.0, (k + 1) / self.ramp) * (self.target - self.length0)
+        err = ref - d.actuator_length[a]
+        torque = np.clip(self.kp * err - self.kd * d.actuator_velocity[a], -self.effort,
+                         self.effort)
+        d.ctrl[a] = np.where(self.servo, ref, torque)
+
+
+def hand_qpos(model, data, hand: SimHand) -> np.ndarray:
+    """(nq,) the hand's joint positions in ``hand.joint_names`` order."""
+    return np.array([data.qpos[model.jnt_qposadr[model.joint(j).id]] for j in hand.joint_names])
+
+
+def object_pose(model, data, oid: int) -> np.ndarray:
+    """(7,) the free object's position and quaternion (w, x, y, z) in the world frame."""
+    return np.r_[data.xpos[oid], data.xquat[oid]].astype(float)
 
 
 def object_pair(model, contact, oid):
