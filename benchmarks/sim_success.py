@@ -1,0 +1,490 @@
+"""Does a high PGR mean the hand holds the object? Grasp measures against physics labels.
+
+Grasps of real hand models (``jaxgrasp.mujoco``: Shadow, Ability, Schunk SVH) on spheres,
+boxes and cylinders of random size, mass and pose relative to the palm, closed with a random
+effort; each closed grasp is stored as (hand, object, object pose, joint positions), read
+back into a Grasp (``grasps_from_qpos``), scored (PCR, PGR, classical measures, the number of
+contacts) and labelled by physics (``hold_levels``: the largest constant push the grasp holds
+along and about the six axes, gravity off). The report gives, per hand and overall, each
+measure's ROC AUC for the binary label (holds 1 weight in all six force directions) and its
+Spearman rho with the weakest force level held, with bootstrap 95 % intervals.
+
+    python benchmarks/sim_success.py [--n 2400] [--quick] [--out benchmarks/results]
+
+Seeded and deterministic (one seed per grasp, whatever the number of worker processes).
+Writes ``sim_success.{md,csv,png}`` and ``sim_success_grasps.json`` (the stored grasps and
+their labels) to ``--out``; ``--stored FILE`` scores the stored grasps of such a file again
+(``--relabel``: and simulates their labels again).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import csv
+import json
+import multiprocessing
+import os
+import pathlib
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+# per hand: nominal object centre in the palm frame (m), gravity during closing, and the
+# lever (m) that turns an actuator's force limit into a fingertip force limit
+HANDS = {
+    "shadow": dict(pos=(0.005, -0.045, 0.09), gravity=None, gravity_frame="world"),
+    "ability": dict(pos=(-0.005, 0.045, 0.05), gravity=(0.0, -9.81, 0.0),
+                    gravity_frame="palm"),
+    "schunk_svh": dict(pos=(0.0, 0.0, 0.08), gravity=None, gravity_frame="world"),
+}
+LEVER = 0.05  # m: a fingertip force limit is the actuator's torque limit over 5 cm
+MEASURES = ("pcr", "pgr_h2", "pgr_exact", "fc_l1", "fc_linf", "sigma_min_G", "isotropy",
+            "ellipsoid_volume", "nc")
+EXACT_MAX_NC = 6
+LINF_MAX_NC = 4
+LABELS = ("force", "torque", "success", "weakest", "unstable")
+# a stored grasp: its specification and the closed state (hand joints, object pose)
+STORED = ("i", "hand", "shape", "size", "mass", "pos", "quat", "effort", "closed", "reason",
+          "qpos", "object_pose")
+
+
+def sample(i: int, seed: int, hands) -> dict:
+    """The i-th grasp's specification, from its own seed."""
+    rng = np.random.default_rng([seed, i])
+    hand = hands[i % len(hands)]
+    shape = ("sphere", "box", "cylinder")[rng.integers(3)]
+    if shape == "sphere":
+        size = [rng.uniform(0.015, 0.035)]
+    elif shape == "box":
+        size = list(rng.uniform(0.012, 0.03, 3))
+    else:
+        size = [rng.uniform(0.012, 0.03), rng.uniform(0.02, 0.05)]
+    q = rng.standard_normal(4)
+    return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size],
+                mass=float(np.exp(rng.uniform(np.log(0.02), np.log(0.5)))),
+                pos=[float(p) for p in np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015,
+                                                                                0.015, 3)],
+                quat=[float(x) for x in q / np.linalg.norm(q)],
+                effort=float(rng.uniform(0.3, 1.0)))
+
+
+_HANDS: dict = {}
+
+
+def _hand(name, effort):
+    import dataclasses
+
+    from jaxgrasp import mujoco as jgm
+
+    if name not in _HANDS:
+        _HANDS[name] = jgm.load_hand(name)
+    h = _HANDS[name]
+    # torque motors squeeze with effort x their closing torque; position servos drive
+    # effort of the way from rest to their closing targets
+    return dataclasses.replace(h, close_effort=h.close_effort * effort,
+                               close_target=h.close_target * effort)
+
+
+def _obj(spec):
+    from jaxgrasp import mujoco as jgm
+
+    return jgm.GraspObject(spec["shape"], tuple(spec["size"]), mass=spec["mass"],
+                           pos=tuple(spec["pos"]), quat=tuple(spec["quat"]))
+
+
+def simulate(spec: dict) -> dict:
+    """Close the hand (a worker process): the stored grasp and its physics labels."""
+    from jaxgrasp import mujoco as jgm
+
+    hand, obj = _hand(spec["hand"], spec["effort"]), _obj(spec)
+    kw = HANDS[spec["hand"]]
+    out = dict(spec)
+    try:
+        model, data, oid, info = jgm.simulate_grasp(hand, obj, gravity=kw["gravity"],
+                                                    gravity_frame=kw["gravity_frame"])
+        out.update(closed=info.held, reason=info.reason, qpos=info.qpos.tolist(),
+                   object_pose=info.object_pose.tolist())
+        out.update(label(spec, out))
+    except (ValueError, RuntimeError) as err:
+        out.update(closed=False, reason=f"error: {err}")
+    return out
+
+
+def relabel(stored: dict) -> dict:
+    """The physics labels of a stored grasp (a worker process)."""
+    out = dict(stored)
+    if "qpos" in stored:
+        out.update(label(stored, stored))
+    return out
+
+
+def label(spec, stored):
+    from jaxgrasp import mujoco as jgm
+
+    hand, obj = _hand(spec["hand"], spec["effort"]), _obj(spec)
+    levels = jgm.hold_levels(hand, obj, stored["object_pose"], stored["qpos"])
+    return dict(force=levels.force.tolist(), torque=levels.torque.tolist(),
+                success=levels.success, weakest=levels.weakest, unstable=levels.unstable)
+
+
+def grasps_of(rows, **replay):
+    """The stored grasps read back: [(row index, Grasp)] for those with >= 2 contacts
+    (``replay``: options of ``grasps_from_qpos``, e.g. ``default_joint_stiffness``)."""
+    from jaxgrasp import mujoco as jgm
+
+    out = []
+    for k, r in enumerate(rows):
+        if "qpos" not in r:
+            continue
+        kw = HANDS[r["hand"]]
+        g, info = jgm.grasps_from_qpos(_hand(r["hand"], r["effort"]), _obj(r),
+                                       r["object_pose"], r["qpos"], gravity=kw["gravity"],
+                                       gravity_frame=kw["gravity_frame"], **replay)
+        r["nc"] = 0 if g is None else int(g.nc)
+        if g is not None and g.nc >= 2:
+            out.append((k, g))
+    return out
+
+
+def fmax_of(name, effort) -> float:
+    """A fingertip force limit (N) from the hand's actuator limits over ``LEVER``."""
+    h = _hand(name, effort)
+    m = h.model
+    limited = m.actuator_forcelimited.astype(bool)
+    servo = np.abs(m.actuator_forcerange[:, 1])[limited]
+    torque = np.median(servo) if servo.size else float(np.median(h.close_effort))
+    return float(torque) / LEVER
+
+
+def score(rows, progress=print):
+    """Every measure of every stored grasp with >= 2 contacts (in place)."""
+    import jaxgrasp as jg
+    from jaxgrasp import measures
+
+    pairs = grasps_of(rows)
+    _REPLAYED[()] = pairs
+    for name in sorted({rows[k]["hand"] for k, _ in pairs}):
+        sel = [(k, g) for k, g in pairs if rows[k]["hand"] == name]
+        t0 = time.perf_counter()
+        batch, mask = jg.stack([g for _, g in sel])
+        fmax = np.array([fmax_of(name, rows[k]["effort"]) for k, _ in sel])
+        weight = np.array([rows[k]["mass"] * 9.81 for k, _ in sel])
+        params = jg.QualityParams(mu=1.0, fmin=0.01 * weight[:, None], fmax=fmax[:, None])
+        res = {"pcr": jg.pcr(batch, params, contact_mask=mask),
+               "pgr_h2": jg.pgr(batch, params, method="h2", h=3, contact_mask=mask)}
+        vals = {m: np.asarray(r.value, float) for m, r in res.items()}
+        status = {m: np.asarray(r.status) for m, r in res.items()}
+        small = [j for j, (k, g) in enumerate(sel) if g.nc <= EXACT_MAX_NC]
+        vals["pgr_exact"] = np.full(len(sel), np.nan)
+        if small:
+            b6, m6 = jg.stack([sel[j][1] for j in small], nc=EXACT_MAX_NC)
+            p6 = jg.QualityParams(mu=1.0, fmin=0.01 * weight[small, None],
+                                  fmax=fmax[small, None])
+            r6 = jg.pgr(b6, p6, method="exact", contact_mask=m6)
+            vals["pgr_exact"][small] = np.asarray(r6.value, float)
+        vals["fc_l1"] = np.asarray(measures.ferrari_canny(batch, 1.0, norm="L1",
+                                                          contact_mask=mask), float)
+        vals["fc_linf"] = np.array([_linf(g) for _, g in sel])
+        vals["sigma_min_G"] = np.asarray(measures.sigma_min_G(batch, contact_mask=mask))
+        vals["isotropy"] = np.asarray(measures.isotropy_index(batch, contact_mask=mask))
+        vals["ellipsoid_volume"] = np.asarray(measures.wrench_ellipsoid_volume(
+            batch, contact_mask=mask))
+        for j, (k, g) in enumerate(sel):
+            rows[k].update({m: float(v[j]) for m, v in vals.items()})
+            rows[k]["status"] = {m: int(s[j]) for m, s in status.items()}
+        progress(f"scored {len(sel)} {name} grasps in {time.perf_counter() - t0:.1f} s")
+
+
+# model choices, each changing one thing of the baseline (k = 1e-3 N, fmax = actuator limit
+# over LEVER, contact stiffness 1000 N/m, 1 N m/rad for joints the model leaves without
+# stiffness, the paper's convention): (name, QualityParams changes, Grasp changes,
+# replay options, convention)
+VARIANTS = (
+    ("baseline", {}, {}, {}, "paper"),
+    ("k = 1e-2 N", {"k": 1e-2}, {}, {}, "paper"),
+    ("k = 1e-1 N", {"k": 1e-1}, {}, {}, "paper"),
+    ("fmax / 5", {"fmax_scale": 0.2}, {}, {}, "paper"),
+    ("fmax x 5", {"fmax_scale": 5.0}, {}, {}, "paper"),
+    ("fmin = 0.1 weight", {"fmin_scale": 10.0}, {}, {}, "paper"),
+    ("contact stiffness 100 N/m", {}, {"contact_stiffness": 100.0}, {}, "paper"),
+    ("contact stiffness 10^4 N/m", {}, {"contact_stiffness": 1e4}, {}, "paper"),
+    ("unservoed joints 0.1 N m/rad", {}, {}, {"default_joint_stiffness": 0.1}, "paper"),
+    ("unservoed joints 10 N m/rad", {}, {}, {"default_joint_stiffness": 10.0}, "paper"),
+    ("SynGrasp's convention", {}, {}, {}, "syngrasp"),
+)
+
+
+_REPLAYED: dict = {}  # replay options -> the scored grasps read back with them
+
+
+def variant_values(rows, variant):
+    """PCR and PGR (H2, h = 3) of every scored grasp under one model choice:
+    {measure: (row indices, values)}."""
+    import jaxgrasp as jg
+
+    name, pchange, gchange, replay, convention = variant
+    pchange = dict(pchange)
+    fmax_scale, fmin_scale = pchange.pop("fmax_scale", 1.0), pchange.pop("fmin_scale", 1.0)
+    key = tuple(sorted(replay.items()))
+    if key not in _REPLAYED:
+        _REPLAYED[key] = [(k, g) for k, g in grasps_of(rows, **replay) if "pcr" in rows[k]]
+    pairs = _REPLAYED[key]
+    out = {"pcr": ([], []), "pgr_h2": ([], [])}
+    for hand in sorted({rows[k]["hand"] for k, _ in pairs}):
+        sel = [(k, g) for k, g in pairs if rows[k]["hand"] == hand]
+        batch, mask = jg.stack([g for _, g in sel])
+        if "contact_stiffness" in gchange:
+            batch = batch.replace(contact_stiffness=jnp_full(batch.contact_stiffness,
+                                                             gchange["contact_stiffness"]))
+        fmax = np.array([fmax_of(hand, rows[k]["effort"]) for k, _ in sel]) * fmax_scale
+        weight = np.array([rows[k]["mass"] * 9.81 for k, _ in sel])
+        params = jg.QualityParams(mu=1.0, fmin=0.01 * fmin_scale * weight[:, None],
+                                  fmax=fmax[:, None], **pchange)
+        for m, fn in (("pcr", jg.pcr), ("pgr_h2", lambda *a, **kw: jg.pgr(
+                *a, method="h2", h=3, **kw))):
+            r = fn(batch, params, convention=convention, contact_mask=mask)
+            out[m][0].extend(k for k, _ in sel)
+            out[m][1].extend(np.asarray(r.value, float).tolist())
+    return out
+
+
+def jnp_full(like, value):
+    import jax.numpy as jnp
+
+    return jnp.full_like(like, value)
+
+
+def variants_table(rows, reps, seed, progress=print):
+    rng = np.random.default_rng(seed + 1)
+    table = []
+    for variant in VARIANTS:
+        t0 = time.perf_counter()
+        vals = variant_values(rows, variant)
+        for m, (idx, v) in vals.items():
+            ok = np.array([rows[k]["success"] for k in idx], bool)
+            hands = np.array([rows[k]["hand"] for k in idx])
+            v = np.asarray(v)
+            entry = dict(variant=variant[0], measure=m)
+            for group in ("all", *HANDS):
+                sel = np.ones(len(v), bool) if group == "all" else hands == group
+                entry[group] = (with_interval(auc, v[sel], ok[sel], rng, reps) if sel.any()
+                                else (np.nan, np.nan, np.nan))
+            table.append(entry)
+        progress(f"variant {variant[0]}: {time.perf_counter() - t0:.1f} s")
+    return table
+
+
+def _linf(grasp) -> float:
+    """Ferrari-Canny L-infinity (4-edge cones) where nc <= LINF_MAX_NC, else NaN: the convex
+    hull of its Minkowski sum of 4^nc points in 6-D takes ~1 s at nc = 4 and ~20 s at 6."""
+    from jaxgrasp import measures
+
+    if grasp.nc > LINF_MAX_NC:
+        return float("nan")
+    return float(measures.ferrari_canny(grasp, 1.0, norm="Linf", n_edges=4))
+
+
+def auc(score_, label_) -> float:
+    """ROC AUC: P(score of a success > score of a failure), ties counted half."""
+    from scipy.stats import rankdata
+
+    pos = np.asarray(label_, bool)
+    n1, n0 = pos.sum(), (~pos).sum()
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(score_)
+    return float((r[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def spearman(x, y) -> float:
+    from scipy.stats import spearmanr
+
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:  # too few, or a constant: no rho
+        return float("nan")
+    return float(spearmanr(x, y).statistic)
+
+
+def with_interval(fn, x, y, rng, reps=1000):
+    """fn(x, y) and the bootstrap 95 % percentile interval over resampled grasps."""
+    x, y = np.asarray(x), np.asarray(y)
+    if len(x) < 2:
+        return float("nan"), float("nan"), float("nan")
+    value = fn(x, y)
+    boot = []
+    for _ in range(reps):
+        idx = rng.integers(len(x), size=len(x))
+        boot.append(fn(x[idx], y[idx]))
+    boot = np.asarray(boot)
+    boot = boot[np.isfinite(boot)]
+    lo, hi = (np.percentile(boot, [2.5, 97.5]) if boot.size else (np.nan, np.nan))
+    return value, float(lo), float(hi)
+
+
+def report(rows, out, reps, seed, elapsed, variants=()):
+    """sim_success.{md,csv,png}; returns the summary table rows."""
+    scored = [r for r in rows if "pcr" in r]
+    groups = {"all": scored}
+    for name in HANDS:
+        sel = [r for r in scored if r["hand"] == name]
+        if sel:
+            groups[name] = sel
+    rng = np.random.default_rng(seed)
+    table = []
+    for gname, sel in groups.items():
+        ok = np.array([r["success"] for r in sel], bool)
+        weakest = np.array([r["weakest"] for r in sel])
+        for m in MEASURES:
+            v = np.array([r.get(m, np.nan) for r in sel], float)
+            keep = np.isfinite(v)
+            a = with_interval(auc, v[keep], ok[keep], rng, reps)
+            s = with_interval(spearman, v[keep], weakest[keep], rng, reps)
+            table.append(dict(group=gname, measure=m, n=int(keep.sum()),
+                              success=float(ok[keep].mean()) if keep.any() else np.nan,
+                              auc=a, spearman=s))
+    _write_csv(scored, out / "sim_success.csv")
+    _write_md(rows, scored, table, variants, out / "sim_success.md", elapsed)
+    _plot(scored, out / "sim_success.png")
+    return table
+
+
+def _write_csv(scored, path):
+    fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *MEASURES, "success",
+              "weakest", *[f"force{d}" for d in ("+x", "-x", "+y", "-y", "+z", "-z")],
+              *[f"torque{d}" for d in ("+x", "-x", "+y", "-y", "+z", "-z")], "unstable"]
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for r in scored:
+            w.writerow([r["i"], r["hand"], r["shape"], " ".join(f"{s:.4f}" for s in r["size"]),
+                        f"{r['mass']:.4f}", f"{r['effort']:.3f}", r["nc"],
+                        *[f"{r[m]:.6g}" for m in MEASURES], int(r["success"]),
+                        f"{r['weakest']:.4g}", *[f"{x:.4g}" for x in r["force"]],
+                        *[f"{x:.4g}" for x in r["torque"]], r["unstable"]])
+    os.replace(tmp, path)
+
+
+def _fmt(t):
+    v, lo, hi = t
+    return "—" if not np.isfinite(v) else f"{v:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def _write_md(rows, scored, table, variants, path, elapsed):
+    from collections import Counter
+
+    lines = ["# Grasp measures against physics labels", "",
+             f"{len(rows)} sampled grasps, {len(scored)} closed with >= 2 contacts and "
+             f"scored; success (holds 1 weight in all six force directions): "
+             f"{np.mean([r['success'] for r in scored]):.1%}. Run time {elapsed:.0f} s.", ""]
+    why = Counter(r.get("reason") or ("< 2 contacts" if "qpos" in r else "")
+                  for r in rows if "pcr" not in r)
+    lines += ["Not scored: " + ", ".join(f"{k or 'held, < 2 contacts'}: {v}"
+                                           for k, v in why.most_common()), ""]
+    lines += ["| group | measure | n | success | ROC AUC [95 % CI] | Spearman rho, weakest "
+              "level [95 % CI] |", "|---|---|---|---|---|---|"]
+    for t in table:
+        lines.append(f"| {t['group']} | {t['measure']} | {t['n']} | {t['success']:.2f} | "
+                     f"{_fmt(t['auc'])} | {_fmt(t['spearman'])} |")
+    if variants:
+        lines += ["", "## Model choices: ROC AUC of PCR and PGR (H2) for the binary label", "",
+                  "| choice | measure | " + " | ".join(("all", *HANDS)) + " |",
+                  "|---|---|" + "---|" * (1 + len(HANDS))]
+        for t in variants:
+            lines.append(f"| {t['variant']} | {t['measure']} | " + " | ".join(
+                _fmt(t[g]) for g in ("all", *HANDS)) + " |")
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+
+
+def _plot(scored, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 3, figsize=(11, 10))
+    weakest = np.array([r["weakest"] for r in scored])
+    hands = [r["hand"] for r in scored]
+    for ax, m in zip(axes.flat, MEASURES):
+        v = np.array([r[m] for r in scored], float)
+        for name in HANDS:
+            sel = np.array([h == name for h in hands]) & np.isfinite(v)
+            if sel.any():
+                ax.scatter(v[sel], weakest[sel], s=6, alpha=0.5, label=name)
+        ax.set_xlabel(m)
+        ax.set_ylabel("weakest level held (weights)")
+        if m not in ("nc", "isotropy"):
+            ax.set_xscale("symlog", linthresh=1e-3)
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _init_worker():
+    import jaxgrasp
+
+    jaxgrasp.setup(cpu_devices=1)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=2400, help="grasps to sample")
+    ap.add_argument("--quick", action="store_true", help="a smoke run: 24 grasps")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=max(1, len(os.sched_getaffinity(0))))
+    ap.add_argument("--hands", nargs="+", default=list(HANDS), choices=list(HANDS))
+    ap.add_argument("--bootstrap", type=int, default=1000)
+    ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
+    ap.add_argument("--stored", type=pathlib.Path, default=None,
+                    help="score the stored grasps of this sim_success_grasps.json (with its "
+                         "labels) instead of simulating new ones")
+    ap.add_argument("--relabel", action="store_true",
+                    help="with --stored: simulate the physics labels again")
+    args = ap.parse_args(argv)
+    if args.n < 1 or args.workers < 1:
+        ap.error("--n and --workers: expected positive integers")
+    if args.relabel and not args.stored:
+        ap.error("--relabel: only with --stored FILE")
+    if args.stored and not args.stored.is_file():
+        ap.error(f"--stored: no file {args.stored}")
+    import jaxgrasp
+
+    jaxgrasp.setup()
+    if args.quick:
+        jaxgrasp.enable_compilation_cache()
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=ctx,
+                                                initializer=_init_worker) as pool:
+        if args.stored:
+            rows = json.loads(args.stored.read_text())
+            if args.relabel:
+                rows = list(pool.map(relabel, rows, chunksize=4))
+        else:
+            n = 24 if args.quick else args.n
+            specs = [sample(i, args.seed, args.hands) for i in range(n)]
+            rows = list(pool.map(simulate, specs, chunksize=4))
+    print(f"simulated and labelled {len(rows)} grasps in {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    tmp = args.out / "sim_success_grasps.json.tmp"
+    tmp.write_text(json.dumps([{k: r[k] for k in STORED + LABELS if k in r} for r in rows]))
+    os.replace(tmp, args.out / "sim_success_grasps.json")
+    score(rows)
+    variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed)
+    table = report(rows, args.out, args.bootstrap, args.seed, time.perf_counter() - t0,
+                   variants)
+    for t in table:
+        if t["group"] == "all":
+            print(f"{t['measure']:18s} AUC {_fmt(t['auc'])}  rho {_fmt(t['spearman'])}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""benchmarks/sim_success.py --quick: grasps simulated, stored, read back, scored and
+labelled by physics; the report files and every number in them."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("mujoco")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.timeout(600)
+def test_quick_run_writes_finite_scores_and_labels(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
+                        "--out", str(tmp_path), "--bootstrap", "50"],
+                       capture_output=True, text=True, timeout=540, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for name in ("sim_success.md", "sim_success.csv", "sim_success.png",
+                 "sim_success_grasps.json"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    stored = json.loads((tmp_path / "sim_success_grasps.json").read_text())
+    assert len(stored) == 24 and {s["hand"] for s in stored} == {"shadow", "ability",
+                                                                 "schunk_svh"}
+    with open(tmp_path / "sim_success.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows, "no grasp closed with two contacts"
+    by_i = {s["i"]: s for s in stored}
+    for row in rows:
+        nc = int(row["nc"])
+        assert nc >= 2 and "qpos" in by_i[int(row["i"])]
+        for key, value in row.items():
+            if key in ("hand", "shape", "size"):
+                continue
+            # documented gaps: the exact PGR only where nc <= 6, L-infinity where nc <= 4
+            if (key == "pgr_exact" and nc > 6) or (key == "fc_linf" and nc > 4):
+                assert value == "nan"
+                continue
+            assert math.isfinite(float(value)), (key, value)
+        levels = [float(row[f"force{d}"]) for d in ("+x", "-x", "+y", "-y", "+z", "-z")]
+        assert all(v == 0 or 0.25 <= v <= 10 for v in levels)
+        assert int(row["success"]) == int(min(levels) >= 1) and float(row["weakest"]) == min(
+            levels)
+    md = (tmp_path / "sim_success.md").read_text()
+    assert "ROC AUC" in md and "| all | pgr_h2 |" in md
+    # the stored grasps read back (grasps_from_qpos) score to the same numbers
+    again = tmp_path / "again"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
+                        "--stored", str(tmp_path / "sim_success_grasps.json"), "--out",
+                        str(again), "--bootstrap", "50"],
+                       capture_output=True, text=True, timeout=540, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (again / "sim_success.csv").read_text() == (tmp_path / "sim_success.csv").read_text()
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"),
+                        "--relabel"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "--relabel" in r.stderr
