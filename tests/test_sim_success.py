@@ -19,9 +19,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.mark.timeout(600)
 def test_quick_run_writes_finite_scores_and_labels(tmp_path):
+    # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when a simulation warns
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
                         "--out", str(tmp_path), "--bootstrap", "50"],
-                       capture_output=True, text=True, timeout=540, cwd=ROOT)
+                       capture_output=True, text=True, timeout=540, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     for name in ("sim_success.md", "sim_success.csv", "sim_success.png",
                  "sim_success_grasps.json"):
@@ -55,9 +56,9 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
                         "--stored", str(tmp_path / "sim_success_grasps.json"), "--out",
                         str(again), "--bootstrap", "50"],
-                       capture_output=True, text=True, timeout=540, cwd=ROOT)
+                       capture_output=True, text=True, timeout=540, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (again / "sim_success.csv").read_text() == (tmp_path / "sim_success.csv").read_text()
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"),
-                        "--relabel"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                        "--relabel"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 2 and "--relabel" in r.stderr
