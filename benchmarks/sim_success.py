@@ -3,13 +3,16 @@
 Grasps of real hand models (``jaxgrasp.mujoco``: Shadow, Ability, Schunk SVH) on spheres,
 boxes and cylinders of random size, mass and pose relative to the palm, closed with a random
 effort; each closed grasp is stored as (hand, object, object pose, joint positions), read
-back into a Grasp (``grasps_from_qpos``), scored (PCR, PGR, classical measures, the number of
-contacts) and labelled by physics (``hold_levels``: the largest constant push the grasp holds
-along and about the six axes, gravity off). The report gives, per hand and overall, each
-measure's ROC AUC for the binary label (holds 1 weight in all six force directions) and its
-Spearman rho with the weakest force level held, with bootstrap 95 % intervals.
+back into a Grasp (``grasps_from_qpos``), scored (PCR, PGR, both also as the worst over the
+label's six pushes, classical measures, the number of contacts; the solver status of every
+PCR and PGR) and labelled by physics (``hold_levels``: the largest constant push the grasp
+holds along and about the six axes, gravity off). The report gives, per hand and overall,
+each measure's ROC AUC for the binary label (holds 1 weight in all six force directions;
+and, the second label set, 1 weight x bounding radius about all six torque directions) and
+its Spearman rho with the weakest level held, with bootstrap 95 % intervals, and a table of
+the AUCs under each model choice.
 
-    python benchmarks/sim_success.py [--n 2400] [--quick] [--out benchmarks/results]
+    python benchmarks/sim_success.py [--n 3000] [--quick] [--out benchmarks/results]
 
 Seeded and deterministic (one seed per grasp, whatever the number of worker processes).
 Writes ``sim_success.{md,csv,png}`` and ``sim_success_grasps.json`` (the stored grasps and
@@ -32,17 +35,23 @@ import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
 
-# per hand: nominal object centre in the palm frame (m), gravity during closing, and the
-# lever (m) that turns an actuator's force limit into a fingertip force limit
+# per hand, in the palm frame: the nominal object centre (m), and for hands whose palm faces
+# +y (the fingers close towards +y) the palm face's y (m), so that an object starts just
+# clear of the palm (its bounding radius + 3 mm further out) instead of inside it; gravity
+# during closing (None: the world's -z) and its frame
 HANDS = {
-    "shadow": dict(pos=(0.005, -0.045, 0.09), gravity=None, gravity_frame="world"),
-    "ability": dict(pos=(-0.005, 0.045, 0.05), gravity=(0.0, -9.81, 0.0),
-                    gravity_frame="palm"),
-    "schunk_svh": dict(pos=(0.0, 0.0, 0.08), gravity=None, gravity_frame="world"),
+    "shadow": dict(pos=(0.005, -0.045, 0.09), face=None, gravity=None, gravity_frame="world",
+                   weightless_closing=True),
+    "ability": dict(pos=(-0.005, 0.0, 0.07), face=0.012, gravity=(0.0, -9.81, 0.0),
+                    gravity_frame="palm", weightless_closing=False),
+    "schunk_svh": dict(pos=(-0.01, 0.0, 0.125), face=0.023, gravity=(0.0, -9.81, 0.0),
+                       gravity_frame="palm", weightless_closing=True),
 }
+CLEARANCE = 0.003  # m
 LEVER = 0.05  # m: a fingertip force limit is the actuator's torque limit over 5 cm
-MEASURES = ("pcr", "pgr_h2", "pgr_exact", "fc_l1", "fc_linf", "sigma_min_G", "isotropy",
-            "ellipsoid_volume", "nc")
+MEASURES = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact", "fc_l1", "fc_linf",
+            "sigma_min_G", "isotropy", "ellipsoid_volume", "nc")
+WITH_STATUS = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact")
 EXACT_MAX_NC = 6
 LINF_MAX_NC = 4
 LABELS = ("force", "torque", "success", "weakest", "unstable")
@@ -63,12 +72,22 @@ def sample(i: int, seed: int, hands) -> dict:
     else:
         size = [rng.uniform(0.012, 0.03), rng.uniform(0.02, 0.05)]
     q = rng.standard_normal(4)
+    pos = np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015, 0.015, 3)
+    if HANDS[hand]["face"] is not None:  # the offset along the palm normal: away from it
+        pos[1] = (HANDS[hand]["face"] + _radius(shape, size) + CLEARANCE
+                  + rng.uniform(0.0, 0.015))
     return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size],
                 mass=float(np.exp(rng.uniform(np.log(0.02), np.log(0.5)))),
-                pos=[float(p) for p in np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015,
-                                                                                0.015, 3)],
+                pos=[float(p) for p in pos],
                 quat=[float(x) for x in q / np.linalg.norm(q)],
                 effort=float(rng.uniform(0.3, 1.0)))
+
+
+def _radius(shape, size) -> float:
+    """The bounding radius (m), as ``jaxgrasp.mujoco.bounding_radius``."""
+    s = np.asarray(size, float)
+    return float(s[0] if shape == "sphere" else np.linalg.norm(s) if shape == "box"
+                 else np.hypot(s[0], s[1]))
 
 
 _HANDS: dict = {}
@@ -82,10 +101,11 @@ def _hand(name, effort):
     if name not in _HANDS:
         _HANDS[name] = jgm.load_hand(name)
     h = _HANDS[name]
-    # torque motors squeeze with effort x their closing torque; position servos drive
-    # effort of the way from rest to their closing targets
+    # torque motors close all the way and squeeze with effort x their closing torque;
+    # position servos drive effort of the way from rest to their closing targets
     return dataclasses.replace(h, close_effort=h.close_effort * effort,
-                               close_target=h.close_target * effort)
+                               close_target=np.where(h.position_servos, h.close_target * effort,
+                                                     h.close_target))
 
 
 def _obj(spec):
@@ -103,8 +123,9 @@ def simulate(spec: dict) -> dict:
     kw = HANDS[spec["hand"]]
     out = dict(spec)
     try:
-        model, data, oid, info = jgm.simulate_grasp(hand, obj, gravity=kw["gravity"],
-                                                    gravity_frame=kw["gravity_frame"])
+        model, data, oid, info = jgm.simulate_grasp(
+            hand, obj, gravity=kw["gravity"], gravity_frame=kw["gravity_frame"],
+            weightless_closing=kw["weightless_closing"])
         out.update(closed=info.held, reason=info.reason, qpos=info.qpos.tolist(),
                    object_pose=info.object_pose.tolist())
         out.update(label(spec, out))
@@ -130,19 +151,22 @@ def label(spec, stored):
                 success=levels.success, weakest=levels.weakest, unstable=levels.unstable)
 
 
-def grasps_of(rows, **replay):
-    """The stored grasps read back: [(row index, Grasp)] for those with >= 2 contacts
-    (``replay``: options of ``grasps_from_qpos``, e.g. ``default_joint_stiffness``)."""
+def grasps_of(rows, only=None, **replay):
+    """The stored grasps read back: [(row index, Grasp)] for those with >= 2 contacts, of
+    the row indices ``only`` (default all); ``replay``: options of ``grasps_from_qpos``,
+    e.g. ``default_joint_stiffness``, a callable standing for its value for the SimHand."""
     from jaxgrasp import mujoco as jgm
 
     out = []
     for k, r in enumerate(rows):
-        if "qpos" not in r:
+        if "qpos" not in r or (only is not None and k not in only):
             continue
         kw = HANDS[r["hand"]]
-        g, info = jgm.grasps_from_qpos(_hand(r["hand"], r["effort"]), _obj(r),
-                                       r["object_pose"], r["qpos"], gravity=kw["gravity"],
-                                       gravity_frame=kw["gravity_frame"], **replay)
+        hand = _hand(r["hand"], r["effort"])
+        opts = {o: v(hand) if callable(v) else v for o, v in replay.items()}
+        g, info = jgm.grasps_from_qpos(hand, _obj(r), r["object_pose"], r["qpos"],
+                                       gravity=kw["gravity"],
+                                       gravity_frame=kw["gravity_frame"], **opts)
         r["nc"] = 0 if g is None else int(g.nc)
         if g is not None and g.nc >= 2:
             out.append((k, g))
@@ -159,32 +183,95 @@ def fmax_of(name, effort) -> float:
     return float(torque) / LEVER
 
 
+# a status that is a true result: the optimum, or quality 0 by definition (rank G < 6)
+SOUND = ("CONVERGED", "INFEASIBLE")
+PUSHES = ("+x", "-x", "+y", "-y", "+z", "-z")  # the label's force directions, world frame
+
+
+def hand_problem(rows, sel, *, nc=None, fmax_scale=1.0, fmin_scale=1.0,
+                 contact_stiffness=None, **params):
+    """One hand's grasps ``sel`` ([(row index, Grasp)]) as one batch: (Grasp, contact mask,
+    QualityParams), the baseline's parameters changed by the arguments (mu 1 as in the
+    simulation, fmin 0.01 weight, fmax from the actuators, ``params``: k); ``nc``: pad to
+    this many contacts (``jaxgrasp.stack``)."""
+    import jax.numpy as jnp
+
+    import jaxgrasp as jg
+
+    batch, mask = jg.stack([g for _, g in sel], nc=nc)
+    if contact_stiffness is not None:
+        batch = batch.replace(contact_stiffness=jnp.full_like(batch.contact_stiffness,
+                                                              contact_stiffness))
+    hand = rows[sel[0][0]]["hand"]
+    fmax = np.array([fmax_of(hand, rows[k]["effort"]) for k, _ in sel]) * fmax_scale
+    weight = np.array([rows[k]["mass"] * 9.81 for k, _ in sel])
+    return batch, mask, jg.QualityParams(mu=1.0, fmin=0.01 * fmin_scale * weight[:, None],
+                                         fmax=fmax[:, None], **params)
+
+
+def robustness(batch, mask, params, convention="paper", pushes=False):
+    """{measure: (values, status names)} of PCR and PGR (H2, h = 3) with the object's
+    weight as the external wrench; with ``pushes`` also ``pcr_6push`` and ``pgr_h2_6push``,
+    the worst value over the label's six pushes (w = the weight's magnitude along +x, -x,
+    +y, -y, +z, -z, zero moment), with the status of that worst, or the first unsound one."""
+    import jax.numpy as jnp
+
+    import jaxgrasp as jg
+
+    def both(b):
+        kw = dict(convention=convention, contact_mask=mask)
+        return {"pcr": jg.pcr(b, params, **kw),
+                "pgr_h2": jg.pgr(b, params, method="h2", h=3, **kw)}
+
+    def unpack(r):
+        return (np.asarray(r.value, float),
+                np.array([jg.Status(int(x)).name for x in np.asarray(r.status)]))
+
+    out = {m: unpack(r) for m, r in both(batch).items()}
+    if pushes:
+        w = np.asarray(batch.w, float)
+        weight = np.linalg.norm(w[:, :3], axis=1)
+        each = {"pcr": [], "pgr_h2": []}
+        for d in range(6):
+            wd = np.zeros_like(w)
+            wd[:, d // 2] = weight if d % 2 == 0 else -weight
+            for m, r in both(batch.replace(w=jnp.asarray(wd))).items():
+                each[m].append(unpack(r))
+        for m, per in each.items():
+            v = np.stack([x for x, _ in per])
+            st = np.stack([x for _, x in per])
+            worst = np.argmin(v, axis=0)
+            cols = np.arange(v.shape[1])
+            status = st[worst, cols]
+            for d in range(6):
+                unsound = ~np.isin(st[d], SOUND) & np.isin(status, SOUND)
+                status = np.where(unsound, st[d], status)
+            out[f"{m}_6push"] = (v[worst, cols], status)
+    return out
+
+
 def score(rows, progress=print):
-    """Every measure of every stored grasp with >= 2 contacts (in place)."""
+    """Every measure of every stored grasp with >= 2 contacts (in place): the values, and
+    ``status[measure]`` for the robustness measures."""
     import jaxgrasp as jg
     from jaxgrasp import measures
 
     pairs = grasps_of(rows)
-    _REPLAYED[()] = pairs
+    _REPLAYED["baseline"] = pairs
     for name in sorted({rows[k]["hand"] for k, _ in pairs}):
         sel = [(k, g) for k, g in pairs if rows[k]["hand"] == name]
         t0 = time.perf_counter()
-        batch, mask = jg.stack([g for _, g in sel])
-        fmax = np.array([fmax_of(name, rows[k]["effort"]) for k, _ in sel])
-        weight = np.array([rows[k]["mass"] * 9.81 for k, _ in sel])
-        params = jg.QualityParams(mu=1.0, fmin=0.01 * weight[:, None], fmax=fmax[:, None])
-        res = {"pcr": jg.pcr(batch, params, contact_mask=mask),
-               "pgr_h2": jg.pgr(batch, params, method="h2", h=3, contact_mask=mask)}
-        vals = {m: np.asarray(r.value, float) for m, r in res.items()}
-        status = {m: np.asarray(r.status) for m, r in res.items()}
+        batch, mask, params = hand_problem(rows, sel)
+        res = robustness(batch, mask, params, pushes=True)
         small = [j for j, (k, g) in enumerate(sel) if g.nc <= EXACT_MAX_NC]
-        vals["pgr_exact"] = np.full(len(sel), np.nan)
+        exact = (np.full(len(sel), np.nan), np.full(len(sel), "", dtype=object))
         if small:
-            b6, m6 = jg.stack([sel[j][1] for j in small], nc=EXACT_MAX_NC)
-            p6 = jg.QualityParams(mu=1.0, fmin=0.01 * weight[small, None],
-                                  fmax=fmax[small, None])
+            b6, m6, p6 = hand_problem(rows, [sel[j] for j in small], nc=EXACT_MAX_NC)
             r6 = jg.pgr(b6, p6, method="exact", contact_mask=m6)
-            vals["pgr_exact"][small] = np.asarray(r6.value, float)
+            exact[0][small] = np.asarray(r6.value, float)
+            exact[1][small] = [jg.Status(int(x)).name for x in np.asarray(r6.status)]
+        res["pgr_exact"] = exact
+        vals = {m: v for m, (v, _) in res.items()}
         vals["fc_l1"] = np.asarray(measures.ferrari_canny(batch, 1.0, norm="L1",
                                                           contact_mask=mask), float)
         vals["fc_linf"] = np.array([_linf(g) for _, g in sel])
@@ -194,86 +281,93 @@ def score(rows, progress=print):
             batch, contact_mask=mask))
         for j, (k, g) in enumerate(sel):
             rows[k].update({m: float(v[j]) for m, v in vals.items()})
-            rows[k]["status"] = {m: int(s[j]) for m, s in status.items()}
+            rows[k]["status"] = {m: str(st[j]) for m, (_, st) in res.items() if st[j]}
         progress(f"scored {len(sel)} {name} grasps in {time.perf_counter() - t0:.1f} s")
 
 
+def _identity(hand):
+    return np.eye(hand.nq)
+
+
 # model choices, each changing one thing of the baseline (k = 1e-3 N, fmax = actuator limit
-# over LEVER, contact stiffness 1000 N/m, 1 N m/rad for joints the model leaves without
-# stiffness, the paper's convention): (name, QualityParams changes, Grasp changes,
-# replay options, convention)
+# over LEVER, fmin 0.01 weight, contact stiffness 1000 N/m, the model's servo gains as Kq
+# and 1 N m/rad for joints the model leaves without stiffness, S from the actuation, the
+# paper's convention, the weight as the external wrench): (name, QualityParams changes,
+# replay options of grasps_from_qpos (a callable: of the SimHand), convention)
 VARIANTS = (
-    ("baseline", {}, {}, {}, "paper"),
-    ("k = 1e-2 N", {"k": 1e-2}, {}, {}, "paper"),
-    ("k = 1e-1 N", {"k": 1e-1}, {}, {}, "paper"),
-    ("fmax / 5", {"fmax_scale": 0.2}, {}, {}, "paper"),
-    ("fmax x 5", {"fmax_scale": 5.0}, {}, {}, "paper"),
-    ("fmin = 0.1 weight", {"fmin_scale": 10.0}, {}, {}, "paper"),
-    ("contact stiffness 100 N/m", {}, {"contact_stiffness": 100.0}, {}, "paper"),
-    ("contact stiffness 10^4 N/m", {}, {"contact_stiffness": 1e4}, {}, "paper"),
-    ("unservoed joints 0.1 N m/rad", {}, {}, {"default_joint_stiffness": 0.1}, "paper"),
-    ("unservoed joints 10 N m/rad", {}, {}, {"default_joint_stiffness": 10.0}, "paper"),
-    ("SynGrasp's convention", {}, {}, {}, "syngrasp"),
+    ("k = 1e-1 N", {"k": 1e-1}, {}, "paper"),
+    ("fmax / 5", {"fmax_scale": 0.2}, {}, "paper"),
+    ("fmax x 5", {"fmax_scale": 5.0}, {}, "paper"),
+    ("fmin = 0.1 weight", {"fmin_scale": 10.0}, {}, "paper"),
+    ("contact stiffness 100 N/m", {"contact_stiffness": 100.0}, {}, "paper"),
+    ("contact stiffness 10^4 N/m", {"contact_stiffness": 1e4}, {}, "paper"),
+    ("unservoed joints 0.1 N m/rad", {}, {"default_joint_stiffness": 0.1}, "paper"),
+    ("unservoed joints 10 N m/rad", {}, {"default_joint_stiffness": 10.0}, "paper"),
+    ("Kq = identity (no servo gains)", {}, {"Kq": _identity}, "paper"),
+    ("S = identity (every joint actuated)", {}, {"S": _identity}, "paper"),
+    ("SynGrasp's convention", {}, {}, "syngrasp"),
 )
 
 
-_REPLAYED: dict = {}  # replay options -> the scored grasps read back with them
+_REPLAYED: dict = {}  # variant name -> the scored grasps read back with its replay options
 
 
-def variant_values(rows, variant):
-    """PCR and PGR (H2, h = 3) of every scored grasp under one model choice:
+def subsample(rows, per_hand, seed):
+    """Up to ``per_hand`` scored grasps of each hand (seeded): the model-choice table's set."""
+    rng = np.random.default_rng(seed + 2)
+    keep = []
+    for name in HANDS:
+        idx = [k for k, r in enumerate(rows) if r["hand"] == name and "pcr" in r]
+        if len(idx) > per_hand:
+            idx = sorted(rng.choice(idx, per_hand, replace=False).tolist())
+        keep += idx
+    return set(keep)
+
+
+def variant_values(rows, variant, keep):
+    """PCR and PGR (H2, h = 3) of the grasps ``keep`` (row indices) under one model choice:
     {measure: (row indices, values)}."""
-    import jaxgrasp as jg
-
-    name, pchange, gchange, replay, convention = variant
-    pchange = dict(pchange)
-    fmax_scale, fmin_scale = pchange.pop("fmax_scale", 1.0), pchange.pop("fmin_scale", 1.0)
-    key = tuple(sorted(replay.items()))
-    if key not in _REPLAYED:
-        _REPLAYED[key] = [(k, g) for k, g in grasps_of(rows, **replay) if "pcr" in rows[k]]
-    pairs = _REPLAYED[key]
+    name, pchange, replay, convention = variant
+    if name not in _REPLAYED:
+        _REPLAYED[name] = (grasps_of(rows, keep, **replay) if replay
+                           else _REPLAYED["baseline"])
+    pairs = [(k, g) for k, g in _REPLAYED[name] if k in keep]
     out = {"pcr": ([], []), "pgr_h2": ([], [])}
     for hand in sorted({rows[k]["hand"] for k, _ in pairs}):
         sel = [(k, g) for k, g in pairs if rows[k]["hand"] == hand]
-        batch, mask = jg.stack([g for _, g in sel])
-        if "contact_stiffness" in gchange:
-            batch = batch.replace(contact_stiffness=jnp_full(batch.contact_stiffness,
-                                                             gchange["contact_stiffness"]))
-        fmax = np.array([fmax_of(hand, rows[k]["effort"]) for k, _ in sel]) * fmax_scale
-        weight = np.array([rows[k]["mass"] * 9.81 for k, _ in sel])
-        params = jg.QualityParams(mu=1.0, fmin=0.01 * fmin_scale * weight[:, None],
-                                  fmax=fmax[:, None], **pchange)
-        for m, fn in (("pcr", jg.pcr), ("pgr_h2", lambda *a, **kw: jg.pgr(
-                *a, method="h2", h=3, **kw))):
-            r = fn(batch, params, convention=convention, contact_mask=mask)
+        batch, mask, params = hand_problem(rows, sel, **pchange)
+        for m, (v, _) in robustness(batch, mask, params, convention).items():
             out[m][0].extend(k for k, _ in sel)
-            out[m][1].extend(np.asarray(r.value, float).tolist())
+            out[m][1].extend(v.tolist())
     return out
 
 
-def jnp_full(like, value):
-    import jax.numpy as jnp
-
-    return jnp.full_like(like, value)
-
-
-def variants_table(rows, reps, seed, progress=print):
+def variants_table(rows, reps, seed, per_hand, progress=print):
+    """ROC AUC of PCR and PGR (H2) under each model choice, on :func:`subsample`'s grasps;
+    the baseline and the six-push worst case are the scored values of the same grasps."""
     rng = np.random.default_rng(seed + 1)
+    keep = subsample(rows, per_hand, seed)
+    idx = sorted(keep)
+    runs = [("baseline", {m: (idx, [rows[k][m] for k in idx]) for m in ("pcr", "pgr_h2")}),
+            ("task wrench: the six pushes, worst", {
+                m: (idx, [rows[k][f"{m}_6push"] for k in idx]) for m in ("pcr", "pgr_h2")})]
     table = []
-    for variant in VARIANTS:
+    for variant in (None, None, *VARIANTS):
         t0 = time.perf_counter()
-        vals = variant_values(rows, variant)
-        for m, (idx, v) in vals.items():
-            ok = np.array([rows[k]["success"] for k in idx], bool)
-            hands = np.array([rows[k]["hand"] for k in idx])
+        name, vals = runs.pop(0) if variant is None else (variant[0], variant_values(
+            rows, variant, keep))
+        for m, (ks, v) in vals.items():
+            ok = np.array([rows[k]["success"] for k in ks], bool)
+            hands = np.array([rows[k]["hand"] for k in ks])
             v = np.asarray(v)
-            entry = dict(variant=variant[0], measure=m)
+            entry = dict(variant=name, measure=m, n=len(ks))
             for group in ("all", *HANDS):
                 sel = np.ones(len(v), bool) if group == "all" else hands == group
                 entry[group] = (with_interval(auc, v[sel], ok[sel], rng, reps) if sel.any()
                                 else (np.nan, np.nan, np.nan))
             table.append(entry)
-        progress(f"variant {variant[0]}: {time.perf_counter() - t0:.1f} s")
+        if variant is not None:
+            progress(f"variant {name}: {time.perf_counter() - t0:.1f} s")
     return table
 
 
@@ -323,8 +417,14 @@ def with_interval(fn, x, y, rng, reps=1000):
     return value, float(lo), float(hi)
 
 
+def torque_labels(r):
+    """The second label set: (holds 1 unit in all six torque directions, weakest level)."""
+    return bool(min(r["torque"]) >= 1.0), float(min(r["torque"]))
+
+
 def report(rows, out, reps, seed, elapsed, variants=()):
-    """sim_success.{md,csv,png}; returns the summary table rows."""
+    """sim_success.{md,csv,png}; returns the summary table rows (label "force": the binary
+    success and the weakest force level; "torque": the same for the torque pushes)."""
     scored = [r for r in rows if "pcr" in r]
     groups = {"all": scored}
     for name in HANDS:
@@ -333,17 +433,21 @@ def report(rows, out, reps, seed, elapsed, variants=()):
             groups[name] = sel
     rng = np.random.default_rng(seed)
     table = []
-    for gname, sel in groups.items():
-        ok = np.array([r["success"] for r in sel], bool)
-        weakest = np.array([r["weakest"] for r in sel])
-        for m in MEASURES:
-            v = np.array([r.get(m, np.nan) for r in sel], float)
-            keep = np.isfinite(v)
-            a = with_interval(auc, v[keep], ok[keep], rng, reps)
-            s = with_interval(spearman, v[keep], weakest[keep], rng, reps)
-            table.append(dict(group=gname, measure=m, n=int(keep.sum()),
-                              success=float(ok[keep].mean()) if keep.any() else np.nan,
-                              auc=a, spearman=s))
+    for label in ("force", "torque"):
+        for gname, sel in groups.items():
+            if label == "force":
+                ok = np.array([r["success"] for r in sel], bool)
+                weakest = np.array([r["weakest"] for r in sel])
+            else:
+                ok, weakest = (np.array(x) for x in zip(*map(torque_labels, sel)))
+            for m in MEASURES:
+                v = np.array([r.get(m, np.nan) for r in sel], float)
+                keep = np.isfinite(v)
+                a = with_interval(auc, v[keep], ok[keep], rng, reps)
+                s = with_interval(spearman, v[keep], weakest[keep], rng, reps)
+                table.append(dict(label=label, group=gname, measure=m, n=int(keep.sum()),
+                                  success=float(ok[keep].mean()) if keep.any() else np.nan,
+                                  auc=a, spearman=s))
     _write_csv(scored, out / "sim_success.csv")
     _write_md(rows, scored, table, variants, out / "sim_success.md", elapsed)
     _plot(scored, out / "sim_success.png")
@@ -351,9 +455,9 @@ def report(rows, out, reps, seed, elapsed, variants=()):
 
 
 def _write_csv(scored, path):
-    fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *MEASURES, "success",
-              "weakest", *[f"force{d}" for d in ("+x", "-x", "+y", "-y", "+z", "-z")],
-              *[f"torque{d}" for d in ("+x", "-x", "+y", "-y", "+z", "-z")], "unstable"]
+    fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *MEASURES,
+              *[f"{m}_status" for m in WITH_STATUS], "success", "weakest",
+              *[f"force{d}" for d in PUSHES], *[f"torque{d}" for d in PUSHES], "unstable"]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
@@ -361,7 +465,8 @@ def _write_csv(scored, path):
         for r in scored:
             w.writerow([r["i"], r["hand"], r["shape"], " ".join(f"{s:.4f}" for s in r["size"]),
                         f"{r['mass']:.4f}", f"{r['effort']:.3f}", r["nc"],
-                        *[f"{r[m]:.6g}" for m in MEASURES], int(r["success"]),
+                        *[f"{r[m]:.6g}" for m in MEASURES],
+                        *[r["status"].get(m, "") for m in WITH_STATUS], int(r["success"]),
                         f"{r['weakest']:.4g}", *[f"{x:.4g}" for x in r["force"]],
                         *[f"{x:.4g}" for x in r["torque"]], r["unstable"]])
     os.replace(tmp, path)
@@ -378,18 +483,32 @@ def _write_md(rows, scored, table, variants, path, elapsed):
     lines = ["# Grasp measures against physics labels", "",
              f"{len(rows)} sampled grasps, {len(scored)} closed with >= 2 contacts and "
              f"scored; success (holds 1 weight in all six force directions): "
-             f"{np.mean([r['success'] for r in scored]):.1%}. Run time {elapsed:.0f} s.", ""]
+             f"{np.mean([r['success'] for r in scored]):.1%}; holds 1 unit in all six torque "
+             f"directions: {np.mean([torque_labels(r)[0] for r in scored]):.1%}. Run time "
+             f"{elapsed:.0f} s.", ""]
     why = Counter(r.get("reason") or ("< 2 contacts" if "qpos" in r else "")
                   for r in rows if "pcr" not in r)
     lines += ["Not scored: " + ", ".join(f"{k or 'held, < 2 contacts'}: {v}"
                                            for k, v in why.most_common()), ""]
-    lines += ["| group | measure | n | success | ROC AUC [95 % CI] | Spearman rho, weakest "
-              "level [95 % CI] |", "|---|---|---|---|---|---|"]
-    for t in table:
-        lines.append(f"| {t['group']} | {t['measure']} | {t['n']} | {t['success']:.2f} | "
-                     f"{_fmt(t['auc'])} | {_fmt(t['spearman'])} |")
+    lines += ["Statuses (" + ", ".join(SOUND) + " are true results): " + "; ".join(
+        f"{m}: " + ", ".join(f"{k} {v}" for k, v in sorted(Counter(
+            r["status"][m] for r in scored if m in r["status"]).items()))
+        for m in WITH_STATUS), ""]
+    for label, title in (("force", "holds 1 weight in all six force directions; rho with "
+                          "the weakest force level"),
+                         ("torque", "holds 1 weight x bounding radius about all six torque "
+                          "directions; rho with the weakest torque level")):
+        lines += [f"## Label: {title}", "",
+                  "| group | measure | n | success | ROC AUC [95 % CI] | Spearman rho "
+                  "[95 % CI] |", "|---|---|---|---|---|---|"]
+        for t in table:
+            if t["label"] == label:
+                lines.append(f"| {t['group']} | {t['measure']} | {t['n']} | "
+                             f"{t['success']:.2f} | {_fmt(t['auc'])} | {_fmt(t['spearman'])} |")
+        lines.append("")
     if variants:
-        lines += ["", "## Model choices: ROC AUC of PCR and PGR (H2) for the binary label", "",
+        lines += [f"## Model choices: ROC AUC of PCR and PGR (H2) for the force label, on "
+                  f"{variants[0]['n']} of the scored grasps", "",
                   "| choice | measure | " + " | ".join(("all", *HANDS)) + " |",
                   "|---|---|" + "---|" * (1 + len(HANDS))]
         for t in variants:
@@ -406,7 +525,7 @@ def _plot(scored, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(3, 3, figsize=(11, 10))
+    fig, axes = plt.subplots(3, 4, figsize=(14, 10))
     weakest = np.array([r["weakest"] for r in scored])
     hands = [r["hand"] for r in scored]
     for ax, m in zip(axes.flat, MEASURES):
@@ -420,6 +539,8 @@ def _plot(scored, path):
         if m not in ("nc", "isotropy"):
             ax.set_xscale("symlog", linthresh=1e-3)
     axes.flat[0].legend(fontsize=8)
+    for ax in axes.flat[len(MEASURES):]:
+        ax.set_visible(False)
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=90)
@@ -435,12 +556,14 @@ def _init_worker():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=2400, help="grasps to sample")
+    ap.add_argument("--n", type=int, default=3000, help="grasps to sample")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 24 grasps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=max(1, len(os.sched_getaffinity(0))))
     ap.add_argument("--hands", nargs="+", default=list(HANDS), choices=list(HANDS))
     ap.add_argument("--bootstrap", type=int, default=1000)
+    ap.add_argument("--variant-grasps", type=int, default=400,
+                    help="scored grasps per hand (seeded) in the model-choice table")
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
     ap.add_argument("--stored", type=pathlib.Path, default=None,
                     help="score the stored grasps of this sim_success_grasps.json (with its "
@@ -448,8 +571,8 @@ def main(argv=None):
     ap.add_argument("--relabel", action="store_true",
                     help="with --stored: simulate the physics labels again")
     args = ap.parse_args(argv)
-    if args.n < 1 or args.workers < 1:
-        ap.error("--n and --workers: expected positive integers")
+    if args.n < 1 or args.workers < 1 or args.variant_grasps < 1:
+        ap.error("--n, --workers and --variant-grasps: expected positive integers")
     if args.relabel and not args.stored:
         ap.error("--relabel: only with --stored FILE")
     if args.stored and not args.stored.is_file():
@@ -478,11 +601,12 @@ def main(argv=None):
     tmp.write_text(json.dumps([{k: r[k] for k in STORED + LABELS if k in r} for r in rows]))
     os.replace(tmp, args.out / "sim_success_grasps.json")
     score(rows)
-    variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed)
+    variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed,
+                                                    args.variant_grasps)
     table = report(rows, args.out, args.bootstrap, args.seed, time.perf_counter() - t0,
                    variants)
     for t in table:
-        if t["group"] == "all":
+        if t["group"] == "all" and t["label"] == "force":
             print(f"{t['measure']:18s} AUC {_fmt(t['auc'])}  rho {_fmt(t['spearman'])}")
 
 

@@ -38,6 +38,12 @@ def test_load_hands(ability):
     assert (free.nq, free.nu, free.model.neq) == (10, 10, 0)
     svh = jgm.load_hand("schunk_svh")
     assert (svh.nq, svh.nu) == (20, 20)
+    assert not svh.position_servos.any() and shadow.position_servos.all()
+    # robosuite's SVH ships no armature; the preset's 1e-4 kg m^2 keeps the closing stable
+    assert np.all(svh.model.dof_armature >= 1e-4) and np.all(ability.model.dof_armature == 0)
+    assert np.all(jgm.load_hand("ability", armature=2e-4).model.dof_armature >= 2e-4)
+    with pytest.raises(ValueError, match="armature: expected"):
+        jgm.load_hand("schunk_svh", armature=-1.0)
     by_path = jgm.load_hand(shadow.path)
     assert by_path.joint_names == shadow.joint_names and by_path.palm == "rh_forearm"
     with pytest.raises(FileNotFoundError, match="neither a hand name"):
@@ -252,3 +258,25 @@ def test_hold_levels_label_by_pushing(ability, ability_grasp):
         assert np.all(b <= a) and np.sum(b) < np.sum(a), (kind, a, b)
     with pytest.raises(ValueError, match="max_level"):
         jgm.hold_levels(ability, BALL, info.object_pose, info.qpos, max_level=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_svh_closes_stably_and_weightless_closing(ability):
+    # the SVH's closing controller on its light links diverged without armature (QACC
+    # warnings, joints far past their ranges); with the preset it closes on a ball and holds
+    svh = jgm.load_hand("schunk_svh")
+    ball = jgm.GraspObject("sphere", (0.02,), mass=0.05, pos=(-0.01, 0.048, 0.125))
+    model, data, oid, info = jgm.simulate_grasp(svh, ball, **PALM_UP)
+    assert info.reason in ("", "dropped"), info.reason
+    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    q = data.qpos[model.jnt_qposadr[[model.joint(j).id for j in svh.joint_names]]]
+    assert np.all(q >= lo[: len(q)] - 0.05) and np.all(q <= hi[: len(q)] + 0.05)
+    # an open palm-up hand and a cube ~2 cm above its palm: with its weight compensated
+    # while the hand (not) closes, the cube starts to fall only after closing and is still
+    # falling in the hold phase; with weightless_closing=False it has landed by then
+    still = jgm.load_hand("ability", close={a: 0.0 for a in ability.actuator_names})
+    high = jgm.GraspObject("box", (0.015,) * 3, mass=0.05, pos=(-0.005, 0.045, 0.06))
+    kw = dict(close_time=0.5, settle_time=0.01, hold_time=0.2, **PALM_UP)
+    floating = jgm.simulate_grasp(still, high, **kw)[3]
+    landed = jgm.simulate_grasp(still, high, weightless_closing=False, **kw)[3]
+    assert floating.reason == "dropped" and landed.held, (floating, landed)

@@ -40,6 +40,12 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
         for key, value in row.items():
             if key in ("hand", "shape", "size"):
                 continue
+            if key.endswith("_status"):  # every PCR and PGR solved to a true result
+                if key == "pgr_exact_status" and nc > 6:
+                    assert value == ""
+                else:
+                    assert value in ("CONVERGED", "INFEASIBLE"), (key, value)
+                continue
             # documented gaps: the exact PGR only where nc <= 6, L-infinity where nc <= 4
             if (key == "pgr_exact" and nc > 6) or (key == "fc_linf" and nc > 4):
                 assert value == "nan"
@@ -50,7 +56,11 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
         assert int(row["success"]) == int(min(levels) >= 1) and float(row["weakest"]) == min(
             levels)
     md = (tmp_path / "sim_success.md").read_text()
-    assert "ROC AUC" in md and "| all | pgr_h2 |" in md
+    assert "ROC AUC" in md and "| all | pgr_h2 |" in md and "## Label: holds 1 weight x" in md
+    # the worst over the six pushes is at most the value under the weight alone
+    for row in rows:
+        for m in ("pcr", "pgr_h2"):
+            assert float(row[f"{m}_6push"]) <= float(row[m]) * (1 + 1e-9) + 1e-12
     # the stored grasps read back (grasps_from_qpos) score to the same numbers
     again = tmp_path / "again"
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",

@@ -218,8 +218,8 @@ def grasp_from_sim(hand: SimHand, obj: GraspObject, *, gravity=None, S=None, syn
       default_joint_stiffness: N m/rad for joint directions the model leaves without
         stiffness.
       merge_radius, merge_angle_deg: contact merging, see :func:`hand_contacts`.
-      **sim_kwargs: close_time, settle_time, hold_time, tol, solver_iterations
-        (:func:`simulate_grasp`).
+      **sim_kwargs: close_time, settle_time, hold_time, tol, solver_iterations,
+        weightless_closing (:func:`simulate_grasp`).
 
     Returns:
       (Grasp or None, PoseInfo): None when no contact carries force. A grasp whose object was

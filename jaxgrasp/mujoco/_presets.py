@@ -70,6 +70,12 @@ _PRESETS = {
     "schunk_svh": ("right_hand_e1", None),
 }
 HAND_NAMES = tuple(_PRESETS)
+# name -> the least joint armature (kg m^2). robosuite's SVH file has none, and its lightest
+# links have an effective inertia down to 3e-7 kg m^2 at a motor: the closing controller's
+# stiffness (closing torque over 0.05 rad) then has omega * dt up to 8 at the 2 ms step, and
+# the explicit integration diverges. 1e-4 (the Shadow file ships 2e-4) brings omega * dt
+# under 0.5; armature changes the transients only, not a grasp at rest.
+_ARMATURE = {"schunk_svh": 1e-4}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +131,13 @@ class SimHand:
         """Number of hand actuators (default columns of S)."""
         return len(self.actuator_names)
 
+    @property
+    def position_servos(self) -> np.ndarray:
+        """(nu,) bool: True for a position servo (it drives to ``close_target`` with its own
+        kp and forcerange), False for a torque motor (driven by the PD law saturated at
+        ``close_effort``)."""
+        return np.array([is_position(self.model, a) for a in range(self.model.nu)], bool)
+
 
 def _generic_close(model) -> np.ndarray:
     """Closing targets (actuator length) by joint range: a joint whose range starts at 0
@@ -178,7 +191,7 @@ def _couple_ability(spec) -> None:
 
 def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
               coupled: bool = True, close: Mapping[str, float] | None = None,
-              closing_torque: float = 0.3) -> SimHand:
+              closing_torque: float = 0.3, armature: float | None = None) -> SimHand:
     """Return a :class:`SimHand` from a preset name or an MJCF file.
 
     Args:
@@ -196,6 +209,8 @@ def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
         whose range starts at 0 flexes to its upper limit, one whose range ends at 0 to its
         lower limit, others stay at 0).
       closing_torque: the most torque a motor applies while closing, N m.
+      armature: every hinge or slide joint with less armature (rotor inertia, kg m^2) gets
+        this much; default the preset's (1e-4 for "schunk_svh", none for the others).
 
     Returns:
       The SimHand.
@@ -220,6 +235,13 @@ def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
     spec = mujoco.MjSpec.from_file(str(path))
     if name == "ability" and coupled:
         _couple_ability(spec)
+    if armature is None:
+        armature = _ARMATURE.get(name if key in _PRESETS else "", 0.0)
+    if not (np.isfinite(armature) and armature >= 0):
+        raise ValueError(f"armature: expected a finite value >= 0 (kg m^2), got {armature!r}")
+    for joint in spec.joints:
+        if joint.type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            joint.armature = max(float(joint.armature), float(armature))
     model = spec.compile()
     palm = palm or preset_palm
     palm_id = 1 if palm is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, palm)

@@ -115,10 +115,12 @@ class PoseInfo:
 def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
                    gravity_frame: str = "world", close_time: float = 1.0,
                    settle_time: float = 0.3, hold_time: float = 0.5, tol: float = 0.005,
-                   solver_iterations: int = 50):
+                   solver_iterations: int = 50, weightless_closing: bool = True):
     """Close the hand on the object and check that it holds the object under gravity.
 
-    Phases: (1) ``close_time`` s with the object's weight compensated (``gravcomp``) while
+    Phases: (1) ``close_time`` s with the object's weight compensated (``gravcomp``; with
+    ``weightless_closing=False`` gravity acts from the start, as on an object resting in a
+    palm-up hand, which friction on the palm keeps from being swept away) while
     the actuator references ramp linearly from the initial posture to
     ``hand.close_target`` over the first 60 % (position servos get the reference as their
     control; torque motors a PD law saturated at ``hand.close_effort``, so that they
@@ -135,6 +137,7 @@ def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
       close_time, settle_time, hold_time: seconds. tol: metres.
       solver_iterations: raise the model's constraint-solver iterations to at least this
         (the Menagerie Shadow hand ships MJX's 1 iteration); 0 keeps the model's.
+      weightless_closing: compensate the object's weight in phase (1).
 
     Returns:
       (model, data, object body id, PoseInfo without contact details): the final state.
@@ -142,6 +145,8 @@ def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
     if gravity_frame not in ("world", "palm"):
         raise ValueError(f"gravity_frame: expected 'world' or 'palm', got {gravity_frame!r}")
     model, data, oid = _scene(hand, obj, gravity, gravity_frame, solver_iterations)
+    if not weightless_closing:
+        model.body_gravcomp[oid] = 0.0
     dt = model.opt.timestep
     n_close, n_settle, n_hold = (max(1, int(round(t / dt))) for t in
                                  (close_time, settle_time, hold_time))
