@@ -317,19 +317,29 @@ def grasps_from_sim(hand: SimHand, obj: GraspObject, poses: Sequence, **kwargs) 
       A :class:`SimGrasps` with one entry per pose; an exception inside one pose's
       simulation becomes ``info.reason`` (``held`` False) and the other poses go on.
     """
-    grasps, infos = [], []
-    for pose in poses:
+    def one(pose):
         if len(pose) == 2 and np.shape(pose[0]) == (3,):
             pos, quat = pose
         else:
             pos, quat = pose, (1.0, 0.0, 0.0, 0.0)
+        return grasp_from_sim(hand, obj.replace(pos=tuple(np.asarray(pos, float)),
+                                                quat=tuple(np.asarray(quat, float))), **kwargs)
+
+    return each_flagged(one, [(pose, {}) for pose in poses])
+
+
+def each_flagged(fn, items) -> SimGrasps:
+    """``fn(item)`` -> (Grasp or None, PoseInfo) for each ``(item, failed)`` of ``items``;
+    an item whose call raises ValueError, RuntimeError or LinAlgError gets None and a
+    PoseInfo saying why (``held`` False, the ``failed`` fields, e.g. ``qpos``), and the
+    others go on: one bad grasp never stops a batch."""
+    grasps, infos = [], []
+    for item, failed in items:
         try:
-            g, info = grasp_from_sim(hand, obj.replace(pos=tuple(np.asarray(pos, float)),
-                                                       quat=tuple(np.asarray(quat, float))),
-                                     **kwargs)
+            g, info = fn(item)
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
             g, info = None, PoseInfo(held=False, reason=f"error: {err}", displacement=np.nan,
-                                     n_raw_contacts=0, n_contacts=0, n_steps=0)
+                                     n_raw_contacts=0, n_contacts=0, n_steps=0, **failed)
         grasps.append(g)
         infos.append(info)
     return SimGrasps(tuple(grasps), tuple(infos))

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from jaxgrasp.mujoco._presets import SimHand
-from jaxgrasp.mujoco._simulate import Drive, GraspObject, _scene
+from jaxgrasp.mujoco._simulate import Drive, GraspObject, build_scene
 
 #: the push directions of :func:`hold_levels`, in the world frame: +x, -x, +y, -y, +z, -z
 DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
@@ -45,7 +45,7 @@ def stored_scene(hand: SimHand, obj: GraspObject, object_pose, qpos, *, gravity=
         raise ValueError(f"qpos: expected a finite ({hand.nq},) array of joint positions in "
                          f"hand.joint_names order, got shape {qpos.shape}")
     pose = _pose(object_pose)
-    model, data, oid = _scene(hand, obj, gravity, gravity_frame, solver_iterations)
+    model, data, oid = build_scene(hand, obj, gravity, gravity_frame, solver_iterations)
     for name, value in zip(hand.joint_names, qpos):
         data.qpos[model.jnt_qposadr[model.joint(name).id]] = value
     adr = model.jnt_qposadr[model.body_jntadr[oid]]
@@ -81,7 +81,7 @@ def grasps_from_qpos(hand: SimHand, obj: GraspObject, object_pose, qpos, **kwarg
       contact carries force. For several: a :class:`SimGrasps`, where a grasp that fails
       is flagged in its PoseInfo and never stops the others.
     """
-    from jaxgrasp.mujoco._extract import PoseInfo, SimGrasps, grasp_at
+    from jaxgrasp.mujoco._extract import PoseInfo, each_flagged, grasp_at
 
     q = np.asarray(qpos, float)
     if q.ndim == 2:
@@ -89,17 +89,8 @@ def grasps_from_qpos(hand: SimHand, obj: GraspObject, object_pose, qpos, **kwarg
         if poses.shape != (len(q), 7):
             raise ValueError(f"object_pose: expected shape ({len(q)}, 7) for {len(q)} "
                              f"postures, got {poses.shape}")
-        grasps, infos = [], []
-        for p, qq in zip(poses, q):
-            try:
-                g, info = grasps_from_qpos(hand, obj, p, qq, **kwargs)
-            except (ValueError, RuntimeError, np.linalg.LinAlgError) as err:
-                g, info = None, PoseInfo(held=False, reason=f"error: {err}",
-                                         displacement=np.nan, n_raw_contacts=0, n_contacts=0,
-                                         n_steps=0, qpos=qq, object_pose=p)
-            grasps.append(g)
-            infos.append(info)
-        return SimGrasps(tuple(grasps), tuple(infos))
+        return each_flagged(lambda pq: grasps_from_qpos(hand, obj, *pq, **kwargs),
+                            [((p, qq), dict(qpos=qq, object_pose=p)) for p, qq in zip(poses, q)])
     scene = {k: kwargs.pop(k) for k in ("gravity", "gravity_frame", "solver_iterations")
              if k in kwargs}
     model, data, oid = stored_scene(hand, obj, object_pose, q, **scene)

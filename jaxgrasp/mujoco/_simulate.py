@@ -50,7 +50,7 @@ class GraspObject:
         return dataclasses.replace(self, **changes)
 
 
-def _scene(hand: SimHand, obj: GraspObject, gravity, gravity_frame: str,
+def build_scene(hand: SimHand, obj: GraspObject, gravity, gravity_frame: str,
            solver_iterations: int):
     """Compile hand + object (free body ``object``); return (model, data, object body id)."""
     d0 = mujoco.MjData(hand.model)
@@ -144,7 +144,7 @@ def simulate_grasp(hand: SimHand, obj: GraspObject, *, gravity=None,
     """
     if gravity_frame not in ("world", "palm"):
         raise ValueError(f"gravity_frame: expected 'world' or 'palm', got {gravity_frame!r}")
-    model, data, oid = _scene(hand, obj, gravity, gravity_frame, solver_iterations)
+    model, data, oid = build_scene(hand, obj, gravity, gravity_frame, solver_iterations)
     if not weightless_closing:
         model.body_gravcomp[oid] = 0.0
     dt = model.opt.timestep
