@@ -52,7 +52,8 @@ LEVER = 0.05  # m: a fingertip force limit is the actuator's torque limit over 5
 MEASURES = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact", "fc_l1", "fc_linf",
             "sigma_min_G", "isotropy", "ellipsoid_volume", "nc")
 WITH_STATUS = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact")
-EXACT_MAX_NC = 6
+# the exact PGR where nc <= 10, in two programs: grasps padded to 6 contacts, and to 10
+EXACT_NC = (6, 10)
 LINF_MAX_NC = 4
 LABELS = ("force", "torque", "success", "weakest", "unstable")
 # a stored grasp: its specification and the closed state (hand joints, object pose)
@@ -250,9 +251,10 @@ def robustness(batch, mask, params, convention="paper", pushes=False):
     return out
 
 
-def score(rows, progress=print):
+def score(rows, exact_nc=EXACT_NC, progress=print):
     """Every measure of every stored grasp with >= 2 contacts (in place): the values, and
-    ``status[measure]`` for the robustness measures."""
+    ``status[measure]`` for the robustness measures; the exact PGR where nc <=
+    ``exact_nc[-1]``, one program per entry of ``exact_nc``."""
     import jaxgrasp as jg
     from jaxgrasp import measures
 
@@ -263,13 +265,14 @@ def score(rows, progress=print):
         t0 = time.perf_counter()
         batch, mask, params = hand_problem(rows, sel)
         res = robustness(batch, mask, params, pushes=True)
-        small = [j for j, (k, g) in enumerate(sel) if g.nc <= EXACT_MAX_NC]
         exact = (np.full(len(sel), np.nan), np.full(len(sel), "", dtype=object))
-        if small:
-            b6, m6, p6 = hand_problem(rows, [sel[j] for j in small], nc=EXACT_MAX_NC)
-            r6 = jg.pgr(b6, p6, method="exact", contact_mask=m6)
-            exact[0][small] = np.asarray(r6.value, float)
-            exact[1][small] = [jg.Status(int(x)).name for x in np.asarray(r6.status)]
+        for lo, hi in zip((0, *exact_nc), exact_nc):
+            group = [j for j, (k, g) in enumerate(sel) if lo < g.nc <= hi]
+            if group:
+                b, m, p = hand_problem(rows, [sel[j] for j in group], nc=hi)
+                r = jg.pgr(b, p, method="exact", contact_mask=m)
+                exact[0][group] = np.asarray(r.value, float)
+                exact[1][group] = [jg.Status(int(x)).name for x in np.asarray(r.status)]
         res["pgr_exact"] = exact
         vals = {m: v for m, (v, _) in res.items()}
         vals["fc_l1"] = np.asarray(measures.ferrari_canny(batch, 1.0, norm="L1",
@@ -302,7 +305,6 @@ VARIANTS = (
     ("contact stiffness 100 N/m", {"contact_stiffness": 100.0}, {}, "paper"),
     ("contact stiffness 10^4 N/m", {"contact_stiffness": 1e4}, {}, "paper"),
     ("unservoed joints 0.1 N m/rad", {}, {"default_joint_stiffness": 0.1}, "paper"),
-    ("unservoed joints 10 N m/rad", {}, {"default_joint_stiffness": 10.0}, "paper"),
     ("Kq = identity (no servo gains)", {}, {"Kq": _identity}, "paper"),
     ("S = identity (every joint actuated)", {}, {"S": _identity}, "paper"),
     ("SynGrasp's convention", {}, {}, "syngrasp"),
@@ -562,7 +564,7 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=max(1, len(os.sched_getaffinity(0))))
     ap.add_argument("--hands", nargs="+", default=list(HANDS), choices=list(HANDS))
     ap.add_argument("--bootstrap", type=int, default=1000)
-    ap.add_argument("--variant-grasps", type=int, default=400,
+    ap.add_argument("--variant-grasps", type=int, default=300,
                     help="scored grasps per hand (seeded) in the model-choice table")
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results")
     ap.add_argument("--stored", type=pathlib.Path, default=None,
@@ -600,7 +602,7 @@ def main(argv=None):
     tmp = args.out / "sim_success_grasps.json.tmp"
     tmp.write_text(json.dumps([{k: r[k] for k in STORED + LABELS if k in r} for r in rows]))
     os.replace(tmp, args.out / "sim_success_grasps.json")
-    score(rows)
+    score(rows, EXACT_NC[:1] if args.quick else EXACT_NC)  # --quick: one exact program
     variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed,
                                                     args.variant_grasps)
     table = report(rows, args.out, args.bootstrap, args.seed, time.perf_counter() - t0,

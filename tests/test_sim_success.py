@@ -46,7 +46,8 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
                 else:
                     assert value in ("CONVERGED", "INFEASIBLE"), (key, value)
                 continue
-            # documented gaps: the exact PGR only where nc <= 6, L-infinity where nc <= 4
+            # documented gaps: the exact PGR only where nc <= 6 with --quick (10 in the
+            # default run), L-infinity where nc <= 4
             if (key == "pgr_exact" and nc > 6) or (key == "fc_linf" and nc > 4):
                 assert value == "nan"
                 continue
