@@ -51,7 +51,7 @@ class GraspObject:
 
 
 def build_scene(hand: SimHand, obj: GraspObject, gravity, gravity_frame: str,
-           solver_iterations: int):
+                solver_iterations: int):
     """Compile hand + object (free body ``object``); return (model, data, object body id)."""
     d0 = mujoco.MjData(hand.model)
     mujoco.mj_kinematics(hand.model, d0)
