@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import csv
+import functools
 import json
 import multiprocessing
 import os
@@ -75,20 +76,15 @@ def sample(i: int, seed: int, hands) -> dict:
     q = rng.standard_normal(4)
     pos = np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015, 0.015, 3)
     if HANDS[hand]["face"] is not None:  # the offset along the palm normal: away from it
-        pos[1] = (HANDS[hand]["face"] + _radius(shape, size) + CLEARANCE
-                  + rng.uniform(0.0, 0.015))
+        from jaxgrasp import mujoco as jgm
+
+        radius = jgm.bounding_radius(jgm.GraspObject(shape, tuple(size)))
+        pos[1] = HANDS[hand]["face"] + radius + CLEARANCE + rng.uniform(0.0, 0.015)
     return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size],
                 mass=float(np.exp(rng.uniform(np.log(0.02), np.log(0.5)))),
                 pos=[float(p) for p in pos],
                 quat=[float(x) for x in q / np.linalg.norm(q)],
                 effort=float(rng.uniform(0.3, 1.0)))
-
-
-def _radius(shape, size) -> float:
-    """The bounding radius (m), as ``jaxgrasp.mujoco.bounding_radius``."""
-    s = np.asarray(size, float)
-    return float(s[0] if shape == "sphere" else np.linalg.norm(s) if shape == "box"
-                 else np.hypot(s[0], s[1]))
 
 
 _HANDS: dict = {}
@@ -186,7 +182,6 @@ def fmax_of(name, effort) -> float:
 
 # a status that is a true result: the optimum, or quality 0 by definition (rank G < 6)
 SOUND = ("CONVERGED", "INFEASIBLE")
-PUSHES = ("+x", "-x", "+y", "-y", "+z", "-z")  # the label's force directions, world frame
 
 
 def hand_problem(rows, sel, *, nc=None, fmax_scale=1.0, fmin_scale=1.0,
@@ -213,11 +208,13 @@ def hand_problem(rows, sel, *, nc=None, fmax_scale=1.0, fmin_scale=1.0,
 def robustness(batch, mask, params, convention="paper", pushes=False):
     """{measure: (values, status names)} of PCR and PGR (H2, h = 3) with the object's
     weight as the external wrench; with ``pushes`` also ``pcr_6push`` and ``pgr_h2_6push``,
-    the worst value over the label's six pushes (w = the weight's magnitude along +x, -x,
-    +y, -y, +z, -z, zero moment), with the status of that worst, or the first unsound one."""
+    the worst value over the label's six pushes (w = the weight's magnitude along each of
+    ``jaxgrasp.mujoco.DIRECTIONS``, zero moment), with the status of that worst, or the first
+    unsound one in that order."""
     import jax.numpy as jnp
 
     import jaxgrasp as jg
+    from jaxgrasp import mujoco as jgm
 
     def both(b):
         kw = dict(convention=convention, contact_mask=mask)
@@ -233,21 +230,19 @@ def robustness(batch, mask, params, convention="paper", pushes=False):
         w = np.asarray(batch.w, float)
         weight = np.linalg.norm(w[:, :3], axis=1)
         each = {"pcr": [], "pgr_h2": []}
-        for d in range(6):
+        for direction in jgm.DIRECTIONS:
             wd = np.zeros_like(w)
-            wd[:, d // 2] = weight if d % 2 == 0 else -weight
+            wd[:, :3] = weight[:, None] * direction
             for m, r in both(batch.replace(w=jnp.asarray(wd))).items():
                 each[m].append(unpack(r))
         for m, per in each.items():
             v = np.stack([x for x, _ in per])
             st = np.stack([x for _, x in per])
-            worst = np.argmin(v, axis=0)
             cols = np.arange(v.shape[1])
-            status = st[worst, cols]
-            for d in range(6):
-                unsound = ~np.isin(st[d], SOUND) & np.isin(status, SOUND)
-                status = np.where(unsound, st[d], status)
-            out[f"{m}_6push"] = (v[worst, cols], status)
+            unsound = ~np.isin(st, SOUND)
+            status = np.where(unsound.any(axis=0), st[unsound.argmax(axis=0), cols],
+                              st[v.argmin(axis=0), cols])
+            out[f"{m}_6push"] = (v.min(axis=0), status)
     return out
 
 
@@ -350,14 +345,16 @@ def variants_table(rows, reps, seed, per_hand, progress=print):
     rng = np.random.default_rng(seed + 1)
     keep = subsample(rows, per_hand, seed)
     idx = sorted(keep)
-    runs = [("baseline", {m: (idx, [rows[k][m] for k in idx]) for m in ("pcr", "pgr_h2")}),
-            ("task wrench: the six pushes, worst", {
-                m: (idx, [rows[k][f"{m}_6push"] for k in idx]) for m in ("pcr", "pgr_h2")})]
+
+    def scored(suffix):
+        return lambda: {m: (idx, [rows[k][m + suffix] for k in idx]) for m in ("pcr", "pgr_h2")}
+
+    runs = [("baseline", scored("")), ("task wrench: the six pushes, worst", scored("_6push")),
+            *((v[0], functools.partial(variant_values, rows, v, keep)) for v in VARIANTS)]
     table = []
-    for variant in (None, None, *VARIANTS):
+    for name, values in runs:
         t0 = time.perf_counter()
-        name, vals = runs.pop(0) if variant is None else (variant[0], variant_values(
-            rows, variant, keep))
+        vals = values()
         for m, (ks, v) in vals.items():
             ok = np.array([rows[k]["success"] for k in ks], bool)
             hands = np.array([rows[k]["hand"] for k in ks])
@@ -368,8 +365,7 @@ def variants_table(rows, reps, seed, per_hand, progress=print):
                 entry[group] = (with_interval(auc, v[sel], ok[sel], rng, reps) if sel.any()
                                 else (np.nan, np.nan, np.nan))
             table.append(entry)
-        if variant is not None:
-            progress(f"variant {name}: {time.perf_counter() - t0:.1f} s")
+        progress(f"variant {name}: {time.perf_counter() - t0:.1f} s")
     return table
 
 
@@ -457,9 +453,12 @@ def report(rows, out, reps, seed, elapsed, variants=()):
 
 
 def _write_csv(scored, path):
+    from jaxgrasp import mujoco as jgm
+
     fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *MEASURES,
               *[f"{m}_status" for m in WITH_STATUS], "success", "weakest",
-              *[f"force{d}" for d in PUSHES], *[f"torque{d}" for d in PUSHES], "unstable"]
+              *[f"force{d}" for d in jgm.DIRECTION_NAMES],
+              *[f"torque{d}" for d in jgm.DIRECTION_NAMES], "unstable"]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)

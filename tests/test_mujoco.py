@@ -268,9 +268,9 @@ def test_svh_closes_stably_and_weightless_closing(ability):
     ball = jgm.GraspObject("sphere", (0.02,), mass=0.05, pos=(-0.01, 0.048, 0.125))
     model, data, oid, info = jgm.simulate_grasp(svh, ball, **PALM_UP)
     assert info.reason in ("", "dropped"), info.reason
-    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
-    q = data.qpos[model.jnt_qposadr[[model.joint(j).id for j in svh.joint_names]]]
-    assert np.all(q >= lo[: len(q)] - 0.05) and np.all(q <= hi[: len(q)] + 0.05)
+    ids = [model.joint(j).id for j in svh.joint_names]
+    q, (lo, hi) = data.qpos[model.jnt_qposadr[ids]], model.jnt_range[ids].T
+    assert np.all(q >= lo - 0.05) and np.all(q <= hi + 0.05)
     # an open palm-up hand and a cube ~2 cm above its palm: with its weight compensated
     # while the hand (not) closes, the cube starts to fall only after closing and is still
     # falling in the hold phase; with weightless_closing=False it has landed by then

@@ -41,7 +41,8 @@ from jaxgrasp.mujoco._presets import (
     DEFAULT_CONTACT_STIFFNESS, DEFAULT_JOINT_STIFFNESS, HAND_NAMES, SimHand, load_hand,
 )
 from jaxgrasp.mujoco._replay import (
-    DIRECTION_NAMES, HoldLevels, bounding_radius, grasps_from_qpos, hold_levels, stored_scene,
+    DIRECTION_NAMES, DIRECTIONS, HoldLevels, bounding_radius, grasps_from_qpos, hold_levels,
+    stored_scene,
 )
 from jaxgrasp.mujoco._simulate import GraspObject, PoseInfo, simulate_grasp
 
@@ -49,6 +50,7 @@ __all__ = [
     "DEFAULT_CONTACT_STIFFNESS",
     "DEFAULT_JOINT_STIFFNESS",
     "DIRECTION_NAMES",
+    "DIRECTIONS",
     "HAND_NAMES",
     "GraspObject",
     "HoldLevels",
