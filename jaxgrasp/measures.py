@@ -1,8 +1,8 @@
 """Classical grasp quality measures, beside PCR and PGR.
 
-Batched over the grasp's leading axes and jit-compiled (except the Ferrari-Canny epsilon,
-which needs a convex hull: qhull through ``scipy.spatial.ConvexHull``, one grasp at a time
-on the host). G is the grasp matrix of :func:`jaxgrasp.grasp_matrix` (rows force, then moment
+Batched over the grasp's leading axes and jit-compiled, except the Ferrari-Canny epsilon,
+computed one grasp at a time on the host (L1: a convex hull, qhull through
+``scipy.spatial.ConvexHull``; L-infinity: an enumeration of facet normals in NumPy). G is the grasp matrix of :func:`jaxgrasp.grasp_matrix` (rows force, then moment
 about the grasp's ``center``, in the grasp's own units: with lengths in mm the moment rows
 are in N mm, so the G-based measures mix units exactly as SynGrasp's do).
 
@@ -42,6 +42,7 @@ import numpy as np
 from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._checks import check_mask
+from jaxgrasp._linf import linf_epsilon, n_candidates
 
 __all__ = [
     "ferrari_canny",
@@ -53,9 +54,10 @@ __all__ = [
     "wrench_ellipsoid_volume",
 ]
 
-#: most points of a partial L-infinity Minkowski sum that :func:`ferrari_canny` hands to
-#: qhull (above it: ``ValueError``)
-LINF_MAX_POINTS = 20_000
+#: most candidate facet normals of an L-infinity :func:`ferrari_canny` (above it:
+#: ``ValueError``): ``jaxgrasp._linf.n_candidates(nc, n_edges)``, about
+#: ``C(nc, 5) (2 n_edges)^5``; ~0.1 s per million
+LINF_MAX_CANDIDATES = 200_000_000
 
 
 def _check(grasp, contact_mask):
@@ -179,18 +181,6 @@ def primitive_wrenches(grasp: Grasp, mu=0.8, n_edges: int = 8, torque_scale=None
     return jnp.concatenate([f, tau], -1)
 
 
-def _hull_vertices(points):
-    """The vertices of conv(points) (all the points while the hull is flat)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    if points.shape[0] <= 7:
-        return points
-    try:
-        return points[ConvexHull(points).vertices]
-    except QhullError:
-        return points
-
-
 def _hull_epsilon(points):
     """Distance from the origin to the boundary of conv(points) (0 if not strictly inside)."""
     from scipy.spatial import ConvexHull, QhullError
@@ -211,10 +201,12 @@ def ferrari_canny(grasp: Grasp, mu=0.8, *, norm: str = "L1", n_edges: int = 8,
     """The Ferrari-Canny epsilon quality: (...) numpy floats, 0 without force closure.
 
     ``min_{|u| = 1} max_{w in W} u . w`` for the wrench set W of unit normal forces:
-    ``L1`` (W = hull of all primitive wrenches, total normal force <= 1) or ``Linf``
+    ``L1`` (W = hull of all primitive wrenches, total normal force <= 1; qhull) or ``Linf``
     (W = Minkowski sum over contacts of hull{0, the contact's primitive wrenches}, each
-    normal force <= 1; the sum is reduced to its hull vertices after each contact, up to
-    ``LINF_MAX_POINTS`` points: seconds for six contacts with 4 edges, slow beyond).
+    normal force <= 1; the minimum over an enumeration of W's candidate facet normals, exact,
+    without building W: :mod:`jaxgrasp._linf`. Its cost grows as ``C(nc, 5) (2 n_edges)^5``:
+    ~0.1 s for 6 contacts with 4 edges, ~3 s for 10; refused above
+    ``LINF_MAX_CANDIDATES``).
 
     Args:
       grasp: a Grasp, optionally batched.
@@ -232,6 +224,12 @@ def ferrari_canny(grasp: Grasp, mu=0.8, *, norm: str = "L1", n_edges: int = 8,
     mu_np = np.asarray(mu, float)
     if not np.all(mu_np >= 0):
         raise ValueError(f"mu: expected a friction coefficient >= 0, got {mu}")
+    n_active = int(mask.sum(axis=-1).max(initial=0))
+    if norm == "Linf" and n_candidates(n_active, n_edges) > LINF_MAX_CANDIDATES:
+        raise ValueError(
+            f"norm='Linf': {n_candidates(n_active, n_edges):,} candidate facets for "
+            f"{n_active} contacts with n_edges={n_edges} (limit LINF_MAX_CANDIDATES = "
+            f"{LINF_MAX_CANDIDATES:,}); use norm='L1' or fewer edges")
     batch = grasp.batch_shape
     W = np.asarray(primitive_wrenches(grasp, mu, n_edges, torque_scale, contact_mask))
     W = W.reshape((-1,) + W.shape[len(batch):])
@@ -243,16 +241,7 @@ def ferrari_canny(grasp: Grasp, mu=0.8, *, norm: str = "L1", n_edges: int = 8,
             out[b] = np.nan
             continue
         if norm == "L1":
-            pts = w.reshape(-1, 6)
+            out[b] = _hull_epsilon(w.reshape(-1, 6))
         else:
-            pts = np.zeros((1, 6))
-            for wi in w:  # Minkowski sum of {0, w_i1, ..., w_im}, kept to its hull vertices
-                if pts.shape[0] * (n_edges + 1) > LINF_MAX_POINTS:
-                    raise ValueError(
-                        f"norm='Linf': {pts.shape[0] * (n_edges + 1)} points in the Minkowski "
-                        f"sum (limit LINF_MAX_POINTS = {LINF_MAX_POINTS}); use norm='L1' or "
-                        "fewer edges")
-                pts = (pts[:, None, :] + np.vstack([np.zeros((1, 6)), wi])[None]).reshape(-1, 6)
-                pts = _hull_vertices(pts)
-        out[b] = _hull_epsilon(pts)
+            out[b] = linf_epsilon(w)
     return out.reshape(batch)

@@ -48,9 +48,49 @@ def test_ferrari_canny_by_hand(octa, mu):
     # eps_Linf <= 6 mu / sqrt(3); qhull finds the minimum there.
     eps = measures.ferrari_canny(octa, mu, n_edges=4)
     np.testing.assert_allclose(eps, mu / 3**0.5, rtol=1e-10)
+    eps_inf = float(measures.ferrari_canny(octa, mu, norm="Linf", n_edges=4))
     if mu == 0.3:
-        eps_inf = measures.ferrari_canny(octa, mu, norm="Linf", n_edges=4)
         np.testing.assert_allclose(eps_inf, 6 * mu / 3**0.5, rtol=1e-10)
+    else:  # another facet is nearer: only the bound
+        assert 0 < eps_inf < 6 * mu / 3**0.5
+
+
+def _minkowski_hull_epsilon(w):
+    """The L-infinity epsilon the slow way: qhull of all (m + 1)^n sums of one vertex of
+    each hull{0, w_i1, ..., w_im}."""
+    from scipy.spatial import ConvexHull
+
+    pts = np.zeros((1, 6))
+    for wi in w:
+        pts = (pts[:, None] + np.vstack([np.zeros((1, 6)), wi])[None]).reshape(-1, 6)
+    return max(float((-ConvexHull(pts).equations[:, -1]).min()), 0.0)
+
+
+@pytest.mark.parametrize("nc, mu, n_edges", [(3, 0.5, 4), (4, 1.0, 4), (4, 0.3, 5),
+                                             (5, 0.8, 3)])
+def test_ferrari_canny_linf_equals_the_hull_of_the_minkowski_sum(hand, nc, mu, n_edges):
+    # the facet-normal enumeration against qhull of every vertex sum; then no sampled
+    # direction has a smaller support than the enumeration's minimum
+    g = hand.grasp(hands.reference_contacts(nc))
+    w = np.asarray(measures.primitive_wrenches(g, mu, n_edges))
+    eps = float(measures.ferrari_canny(g, mu, norm="Linf", n_edges=n_edges))
+    assert eps > 0
+    np.testing.assert_allclose(eps, _minkowski_hull_epsilon(w), rtol=1e-9)
+    u = np.random.default_rng(nc).normal(size=(20000, 6))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    h = np.maximum(np.einsum("sd,imd->sim", u, w).max(axis=2), 0.0).sum(axis=1)
+    assert h.min() >= eps * (1 - 1e-12)
+
+
+def test_ferrari_canny_linf_limits(hand, octa):
+    # without friction the six axis contacts resist no moment; two contacts span 5 dims
+    assert float(measures.ferrari_canny(octa, 0.0, norm="Linf", n_edges=4)) == 0.0
+    g = hand.grasp(hands.reference_contacts(6))
+    mask = np.array([True, True] + [False] * 4)
+    assert float(measures.ferrari_canny(g, 1.0, norm="Linf", n_edges=4,
+                                        contact_mask=mask)) == 0.0
+    with pytest.raises(ValueError, match="candidate facets for 6 contacts with n_edges=64"):
+        measures.ferrari_canny(g, 1.0, norm="Linf", n_edges=64)
 
 
 def test_ferrari_canny_is_a_lower_bound_of_every_support(octa):
