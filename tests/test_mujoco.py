@@ -280,3 +280,60 @@ def test_svh_closes_stably_and_weightless_closing(ability):
     floating = jgm.simulate_grasp(still, high, **kw)[3]
     landed = jgm.simulate_grasp(still, high, weightless_closing=False, **kw)[3]
     assert floating.reason == "dropped" and landed.held, (floating, landed)
+
+
+def _box_stl(path, half):
+    """A binary STL (MuJoCo reads no ASCII STL) of the box [-half, half]: 12 outward
+    triangles."""
+    h = np.asarray(half, float)
+    faces = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            u, v = [a for a in range(3) if a != axis]
+            quad = []
+            for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+                p = np.zeros(3)
+                p[axis], p[u], p[v] = sign * h[axis], a * h[u], b * h[v]
+                quad.append(p)
+            n = np.zeros(3)
+            n[axis] = sign
+            if np.dot(np.cross(quad[1] - quad[0], quad[2] - quad[0]), n) < 0:
+                quad = quad[::-1]
+            faces += [(n, quad[0], quad[1], quad[2]), (n, quad[0], quad[2], quad[3])]
+    rec = np.zeros(len(faces), dtype=[("f", "<f4", (12,)), ("attr", "<u2")])
+    rec["f"] = [np.concatenate(face) for face in faces]
+    path.write_bytes(b"\0" * 80 + np.uint32(len(faces)).tobytes() + rec.tobytes())
+    return str(path)
+
+
+@pytest.mark.timeout(120)
+def test_mesh_object_is_the_box_it_describes(tmp_path):
+    # an STL box (file in mm, scale 1e-3) against the primitive box of the same half-sizes:
+    # the same bounding radius and inertia, a held Shadow grasp, and its stored form replays
+    half = (0.02, 0.015, 0.03)
+    path = _box_stl(tmp_path / "box.stl", [1000 * x for x in half])
+    pose = dict(mass=0.1, pos=(0.005, -0.045, 0.09))
+    mesh = jgm.GraspObject("mesh", (1e-3,), mesh=path, **pose)
+    box = jgm.GraspObject("box", half, **pose)
+    # (the STL stores float32 coordinates)
+    assert jgm.bounding_radius(mesh) == pytest.approx(jgm.bounding_radius(box), rel=1e-6)
+    shadow = jgm.load_hand("shadow")
+    inertia = []
+    for obj in (mesh, box):
+        model, _, oid, _ = jgm.simulate_grasp(shadow, obj, close_time=0.01, settle_time=0.01,
+                                              hold_time=0.01)
+        inertia.append(model.body_inertia[oid].copy())
+    np.testing.assert_allclose(np.sort(inertia[0]), np.sort(inertia[1]), rtol=1e-6)
+    grasp, info = jgm.grasp_from_sim(shadow, mesh)
+    assert info.held and grasp.nc >= 2, info
+    g, _ = jgm.grasps_from_qpos(shadow, mesh, info.object_pose, info.qpos)
+    assert g.nc == grasp.nc
+    np.testing.assert_allclose(np.asarray(g.points), np.asarray(grasp.points), atol=5e-4)
+    with pytest.raises(ValueError, match="mesh: a file exactly when shape is 'mesh'"):
+        jgm.GraspObject("box", half, mesh=path)
+    with pytest.raises(ValueError, match="mesh: a file exactly when shape is 'mesh'"):
+        jgm.GraspObject("mesh", (1.0,))
+    with pytest.raises(ValueError, match="mesh: expected an existing"):
+        jgm.GraspObject("mesh", (1.0,), mesh=str(tmp_path / "none.stl"))
+    with pytest.raises(ValueError, match="size: a mesh needs 1 positive sizes"):
+        jgm.GraspObject("mesh", (1.0, 2.0), mesh=path)

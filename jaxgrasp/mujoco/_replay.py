@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from jaxgrasp.mujoco._presets import SimHand
-from jaxgrasp.mujoco._simulate import Drive, GraspObject, build_scene
+from jaxgrasp.mujoco._simulate import Drive, GraspObject, build_scene, mesh_points
 
 #: the push directions of :func:`hold_levels`, in the world frame: +x, -x, +y, -y, +z, -z
 DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
@@ -128,6 +128,8 @@ class HoldLevels:
 def bounding_radius(obj: GraspObject) -> float:
     """The radius of the object's bounding sphere about its centre, metres."""
     s = np.asarray(obj.size, float)
+    if obj.shape == "mesh":
+        return float(np.linalg.norm(mesh_points(obj), axis=1).max())
     if obj.shape == "sphere":
         return float(s[0])
     if obj.shape == "box":

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import pathlib
 
 import mujoco
 import numpy as np
@@ -10,18 +12,21 @@ import numpy as np
 from jaxgrasp.mujoco._presets import SimHand, dense_moment, is_position
 
 _SHAPES = {"sphere": (mujoco.mjtGeom.mjGEOM_SPHERE, 1), "box": (mujoco.mjtGeom.mjGEOM_BOX, 3),
-           "cylinder": (mujoco.mjtGeom.mjGEOM_CYLINDER, 2)}
+           "cylinder": (mujoco.mjtGeom.mjGEOM_CYLINDER, 2),
+           "mesh": (mujoco.mjtGeom.mjGEOM_MESH, 1)}
+MESH_SUFFIXES = (".stl", ".obj", ".msh")
 
 
 @dataclasses.dataclass(frozen=True)
 class GraspObject:
-    """A primitive object to grasp, posed relative to the hand's palm body.
+    """An object to grasp, posed relative to the hand's palm body.
 
     Attributes:
-      shape: "sphere", "box" or "cylinder".
+      shape: "sphere", "box", "cylinder" or "mesh".
       size: MuJoCo geom size: sphere (radius,), box half-sizes (3,), cylinder (radius,
-        half-length), metres.
-      mass: kg.
+        half-length), metres; mesh (scale,): the factor from the file's coordinates to
+        metres.
+      mass: kg (MuJoCo spreads it over the shape's volume for the inertia).
       friction: sliding friction coefficient (MuJoCo combines it with the hand's by max).
       pos: (3,) centre in the palm frame, metres. quat: (4,) orientation in the palm frame
         (w, x, y, z).
@@ -33,10 +38,19 @@ class GraspObject:
     friction: float = 1.0
     pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    mesh: str | None = None
 
     def __post_init__(self):
         if self.shape not in _SHAPES:
             raise ValueError(f"shape: expected one of {tuple(_SHAPES)}, got {self.shape!r}")
+        if (self.shape == "mesh") != (self.mesh is not None):
+            raise ValueError("mesh: a file exactly when shape is 'mesh', got "
+                             f"shape={self.shape!r}, mesh={self.mesh!r}")
+        if self.mesh is not None:
+            path = pathlib.Path(self.mesh)
+            if path.suffix.lower() not in MESH_SUFFIXES or not path.is_file():
+                raise ValueError(f"mesh: expected an existing {'/'.join(MESH_SUFFIXES)} file, "
+                                 f"got {self.mesh!r}")
         n = _SHAPES[self.shape][1]
         if len(self.size) != n or min(self.size) <= 0:
             raise ValueError(f"size: a {self.shape} needs {n} positive sizes, got {self.size}")
@@ -67,10 +81,7 @@ def build_scene(hand: SimHand, obj: GraspObject, gravity, gravity_frame: str,
     body = spec.worldbody.add_body(name="object", pos=x + R @ np.asarray(obj.pos, float),
                                    quat=pq, gravcomp=1.0)
     body.add_freejoint(name="object_free")
-    gtype, n = _SHAPES[obj.shape]
-    body.add_geom(name="object_geom", type=gtype, size=list(obj.size) + [0.0] * (3 - n),
-                  mass=obj.mass, friction=[obj.friction, 0.005, 0.0001],
-                  contype=hand.contype, conaffinity=hand.conaffinity)
+    add_object_geom(spec, body, obj, contype=hand.contype, conaffinity=hand.conaffinity)
     model = spec.compile()
     if gravity is not None:
         g = np.asarray(gravity, float)
@@ -78,6 +89,38 @@ def build_scene(hand: SimHand, obj: GraspObject, gravity, gravity_frame: str,
             raise ValueError(f"gravity: expected shape (3,), got {g.shape}")
         model.opt.gravity[:] = R @ g if gravity_frame == "palm" else g
     return model, mujoco.MjData(model), model.body("object").id
+
+
+def add_object_geom(spec, body, obj: GraspObject, **geom) -> None:
+    """The object's geom ``object_geom`` on ``body`` of ``spec`` (and its mesh asset
+    ``object_mesh``, the file's coordinates scaled by ``size[0]``)."""
+    gtype, n = _SHAPES[obj.shape]
+    if obj.shape == "mesh":
+        spec.add_mesh(name="object_mesh", file=str(pathlib.Path(obj.mesh).resolve()),
+                      scale=[float(obj.size[0])] * 3)
+        geom.update(meshname="object_mesh")
+    else:
+        geom.update(size=list(obj.size) + [0.0] * (3 - n))
+    body.add_geom(name="object_geom", type=gtype, mass=obj.mass,
+                  friction=[obj.friction, 0.005, 0.0001], **geom)
+
+
+@functools.lru_cache(maxsize=64)
+def _mesh_points(path: str, scale: float) -> np.ndarray:
+    spec = mujoco.MjSpec()
+    body = spec.worldbody.add_body(name="object")
+    add_object_geom(spec, body, GraspObject("mesh", (scale,), mesh=path))
+    m = spec.compile()
+    a, n = m.mesh_vertadr[0], m.mesh_vertnum[0]
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, m.geom_quat[0])
+    return m.geom_pos[0] + m.mesh_vert[a:a + n] @ R.reshape(3, 3).T
+
+
+def mesh_points(obj: GraspObject) -> np.ndarray:
+    """(n, 3) the vertices of a mesh object in its body frame, metres (MuJoCo places the
+    mesh so that its centroid and principal axes are the geom's frame)."""
+    return _mesh_points(str(pathlib.Path(obj.mesh).resolve()), float(obj.size[0])).copy()
 
 
 @dataclasses.dataclass(frozen=True)
