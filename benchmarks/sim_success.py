@@ -55,19 +55,48 @@ MEASURES = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact", "fc_l1", 
 WITH_STATUS = ("pcr", "pgr_h2", "pcr_6push", "pgr_h2_6push", "pgr_exact")
 # the exact PGR where nc <= 10, in two programs: grasps padded to 6 contacts, and to 10
 EXACT_NC = (6, 10)
-LINF_MAX_NC = 4
+# Ferrari-Canny L-infinity with 4-edge cones where nc <= 10 (as the exact PGR): ~3 s a grasp
+# at nc = 10, 10-150 s at 11-16
+LINF_EDGES, LINF_MAX_NC = 4, 10
 LABELS = ("force", "torque", "success", "weakest", "unstable")
 # a stored grasp: its specification and the closed state (hand joints, object pose)
-STORED = ("i", "hand", "shape", "size", "mass", "pos", "quat", "effort", "closed", "reason",
-          "qpos", "object_pose")
+STORED = ("i", "hand", "shape", "size", "mesh", "mass", "pos", "quat", "effort", "closed",
+          "reason", "qpos", "object_pose")
+# object meshes of the robosuite wheel (pip install --no-deps robosuite), each scaled to a
+# random bounding radius
+MESHES = ("bottle", "bread", "can", "cereal", "lemon", "milk")
+MESH_RADIUS = (0.02, 0.045)  # m
 
 
-def sample(i: int, seed: int, hands) -> dict:
-    """The i-th grasp's specification, from its own seed."""
+def mesh_file(name: str) -> str:
+    """The path of robosuite's object mesh ``name`` (an STL), without importing robosuite."""
+    import importlib.metadata
+
+    try:
+        dist = importlib.metadata.distribution("robosuite")
+    except importlib.metadata.PackageNotFoundError:
+        raise SystemExit("mesh objects need robosuite's object meshes: pip install --no-deps "
+                         "robosuite (or pass --no-meshes)") from None
+    path = pathlib.Path(dist.locate_file(f"robosuite/models/assets/objects/meshes/{name}.stl"))
+    if not path.is_file():
+        raise SystemExit(f"mesh objects: {path} is missing from the robosuite install")
+    return str(path)
+
+
+def sample(i: int, seed: int, hands, meshes: bool = True) -> dict:
+    """The i-th grasp's specification, from its own seed; ``meshes``: a quarter of the objects
+    are robosuite meshes (:data:`MESHES`)."""
+    from jaxgrasp import mujoco as jgm
+
     rng = np.random.default_rng([seed, i])
     hand = hands[i % len(hands)]
-    shape = ("sphere", "box", "cylinder")[rng.integers(3)]
-    if shape == "sphere":
+    shape = ("sphere", "box", "cylinder", "mesh")[rng.integers(4 if meshes else 3)]
+    mesh = None
+    if shape == "mesh":
+        mesh = MESHES[rng.integers(len(MESHES))]
+        unit = jgm.bounding_radius(jgm.GraspObject("mesh", (1.0,), mesh=mesh_file(mesh)))
+        size = [rng.uniform(*MESH_RADIUS) / unit]
+    elif shape == "sphere":
         size = [rng.uniform(0.015, 0.035)]
     elif shape == "box":
         size = list(rng.uniform(0.012, 0.03, 3))
@@ -76,11 +105,10 @@ def sample(i: int, seed: int, hands) -> dict:
     q = rng.standard_normal(4)
     pos = np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015, 0.015, 3)
     if HANDS[hand]["face"] is not None:  # the offset along the palm normal: away from it
-        from jaxgrasp import mujoco as jgm
-
-        radius = jgm.bounding_radius(jgm.GraspObject(shape, tuple(size)))
+        radius = jgm.bounding_radius(jgm.GraspObject(
+            shape, tuple(size), mesh=None if mesh is None else mesh_file(mesh)))
         pos[1] = HANDS[hand]["face"] + radius + CLEARANCE + rng.uniform(0.0, 0.015)
-    return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size],
+    return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size], mesh=mesh,
                 mass=float(np.exp(rng.uniform(np.log(0.02), np.log(0.5)))),
                 pos=[float(p) for p in pos],
                 quat=[float(x) for x in q / np.linalg.norm(q)],
@@ -108,7 +136,9 @@ def _hand(name, effort):
 def _obj(spec):
     from jaxgrasp import mujoco as jgm
 
+    mesh = spec.get("mesh")
     return jgm.GraspObject(spec["shape"], tuple(spec["size"]), mass=spec["mass"],
+                           mesh=None if mesh is None else mesh_file(mesh),
                            pos=tuple(spec["pos"]), quat=tuple(spec["quat"]))
 
 
@@ -148,26 +178,34 @@ def label(spec, stored):
                 success=levels.success, weakest=levels.weakest, unstable=levels.unstable)
 
 
-def grasps_of(rows, only=None, **replay):
+def grasps_of(rows, only=None, pool=None, **replay):
     """The stored grasps read back: [(row index, Grasp)] for those with >= 2 contacts, of
-    the row indices ``only`` (default all); ``replay``: options of ``grasps_from_qpos``,
-    e.g. ``default_joint_stiffness``, a callable standing for its value for the SimHand."""
-    from jaxgrasp import mujoco as jgm
-
+    the row indices ``only`` (default all), in ``pool`` (an executor; default this process);
+    ``replay``: options of ``grasps_from_qpos``, e.g. ``default_joint_stiffness``, a callable
+    standing for its value for the SimHand."""
+    todo = [k for k, r in enumerate(rows) if "qpos" in r and (only is None or k in only)]
+    mapper = functools.partial(pool.map, chunksize=8) if pool is not None else map
     out = []
-    for k, r in enumerate(rows):
-        if "qpos" not in r or (only is not None and k not in only):
-            continue
-        kw = HANDS[r["hand"]]
-        hand = _hand(r["hand"], r["effort"])
-        opts = {o: v(hand) if callable(v) else v for o, v in replay.items()}
-        g, info = jgm.grasps_from_qpos(hand, _obj(r), r["object_pose"], r["qpos"],
-                                       gravity=kw["gravity"],
-                                       gravity_frame=kw["gravity_frame"], **opts)
-        r["nc"] = 0 if g is None else int(g.nc)
+    for k, g in zip(todo, mapper(replay_row, [rows[k] for k in todo],
+                                 [replay] * len(todo))):
+        rows[k]["nc"] = 0 if g is None else int(g.nc)
         if g is not None and g.nc >= 2:
             out.append((k, g))
     return out
+
+
+def replay_row(r, replay):
+    """One stored grasp read back (a worker process): a Grasp of NumPy arrays, or None."""
+    import jax
+
+    from jaxgrasp import mujoco as jgm
+
+    kw = HANDS[r["hand"]]
+    hand = _hand(r["hand"], r["effort"])
+    opts = {o: v(hand) if callable(v) else v for o, v in replay.items()}
+    g, _ = jgm.grasps_from_qpos(hand, _obj(r), r["object_pose"], r["qpos"],
+                                gravity=kw["gravity"], gravity_frame=kw["gravity_frame"], **opts)
+    return None if g is None else jax.tree_util.tree_map(np.asarray, g)
 
 
 def fmax_of(name, effort) -> float:
@@ -246,15 +284,20 @@ def robustness(batch, mask, params, convention="paper", pushes=False):
     return out
 
 
-def score(rows, exact_nc=EXACT_NC, progress=print):
+def score(rows, exact_nc=EXACT_NC, pool=None, progress=print):
     """Every measure of every stored grasp with >= 2 contacts (in place): the values, and
     ``status[measure]`` for the robustness measures; the exact PGR where nc <=
-    ``exact_nc[-1]``, one program per entry of ``exact_nc``."""
+    ``exact_nc[-1]``, one program per entry of ``exact_nc``. Ferrari-Canny L-infinity runs in
+    ``pool`` (an executor; default this process) while this process scores the rest."""
     import jaxgrasp as jg
     from jaxgrasp import measures
 
-    pairs = grasps_of(rows)
+    pairs = grasps_of(rows, pool=pool)
     _REPLAYED["baseline"] = pairs
+    submit = pool.submit if pool is not None else _run_now
+    # the largest first: the longest jobs start while the others fill in
+    linf = {k: submit(fc_linf, g)
+            for k, g in sorted(pairs, key=lambda p: -p[1].nc) if g.nc <= LINF_MAX_NC}
     for name in sorted({rows[k]["hand"] for k, _ in pairs}):
         sel = [(k, g) for k, g in pairs if rows[k]["hand"] == name]
         t0 = time.perf_counter()
@@ -272,7 +315,6 @@ def score(rows, exact_nc=EXACT_NC, progress=print):
         vals = {m: v for m, (v, _) in res.items()}
         vals["fc_l1"] = np.asarray(measures.ferrari_canny(batch, 1.0, norm="L1",
                                                           contact_mask=mask), float)
-        vals["fc_linf"] = np.array([_linf(g) for _, g in sel])
         vals["sigma_min_G"] = np.asarray(measures.sigma_min_G(batch, contact_mask=mask))
         vals["isotropy"] = np.asarray(measures.isotropy_index(batch, contact_mask=mask))
         vals["ellipsoid_volume"] = np.asarray(measures.wrench_ellipsoid_volume(
@@ -281,6 +323,31 @@ def score(rows, exact_nc=EXACT_NC, progress=print):
             rows[k].update({m: float(v[j]) for m, v in vals.items()})
             rows[k]["status"] = {m: str(st[j]) for m, (_, st) in res.items() if st[j]}
         progress(f"scored {len(sel)} {name} grasps in {time.perf_counter() - t0:.1f} s")
+    t0 = time.perf_counter()
+    for k, _ in pairs:
+        rows[k]["fc_linf"] = linf[k].result() if k in linf else float("nan")
+    progress(f"Ferrari-Canny L-infinity: waited {time.perf_counter() - t0:.1f} s for it")
+
+
+class _Done:
+    """A finished job (``concurrent.futures.Future``'s ``result``)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+def _run_now(fn, *args):
+    return _Done(fn(*args))
+
+
+def fc_linf(grasp) -> float:
+    """Ferrari-Canny L-infinity, mu 1 and ``LINF_EDGES``-edge cones (a worker process)."""
+    from jaxgrasp import measures
+
+    return float(measures.ferrari_canny(grasp, 1.0, norm="Linf", n_edges=LINF_EDGES))
 
 
 def _identity(hand):
@@ -321,25 +388,33 @@ def subsample(rows, per_hand, seed):
     return set(keep)
 
 
-def variant_values(rows, variant, keep):
+def variant_values(rows, variant, keep, pool=None):
     """PCR and PGR (H2, h = 3) of the grasps ``keep`` (row indices) under one model choice:
-    {measure: (row indices, values)}."""
+    {measure: (row indices, values)}. Each hand's batch is the baseline's (every scored
+    grasp, the same padding) with the grasps outside ``keep`` masked off, so that a choice
+    that keeps the shapes (all but S and the convention) reuses the baseline's programs; a
+    replay that changes nz (S) gets a batch of ``keep`` alone."""
     name, pchange, replay, convention = variant
     if name not in _REPLAYED:
-        _REPLAYED[name] = (grasps_of(rows, keep, **replay) if replay
-                           else _REPLAYED["baseline"])
-    pairs = [(k, g) for k, g in _REPLAYED[name] if k in keep]
+        _REPLAYED[name] = dict(grasps_of(rows, keep, pool, **replay)) if replay else {}
+    changed = _REPLAYED[name]
     out = {"pcr": ([], []), "pgr_h2": ([], [])}
-    for hand in sorted({rows[k]["hand"] for k, _ in pairs}):
-        sel = [(k, g) for k, g in pairs if rows[k]["hand"] == hand]
-        batch, mask, params = hand_problem(rows, sel, **pchange)
-        for m, (v, _) in robustness(batch, mask, params, convention).items():
-            out[m][0].extend(k for k, _ in sel)
-            out[m][1].extend(v.tolist())
+    for hand in sorted({rows[k]["hand"] for k in keep}):
+        base = [(k, g) for k, g in _REPLAYED["baseline"] if rows[k]["hand"] == hand]
+        sel = [(k, changed.get(k, g)) for k, g in base if not replay or k not in keep
+               or k in changed]
+        if {g.nz for _, g in sel} != {base[0][1].nz}:
+            sel = [(k, g) for k, g in sel if k in keep]
+        batch, mask, params = hand_problem(rows, sel, nc=max(g.nc for _, g in base),
+                                           **pchange)
+        on = np.array([k in keep for k, _ in sel])
+        for m, (v, _) in robustness(batch, mask & on[:, None], params, convention).items():
+            out[m][0].extend(k for k, _ in sel if k in keep)
+            out[m][1].extend(v[on].tolist())
     return out
 
 
-def variants_table(rows, reps, seed, per_hand, progress=print):
+def variants_table(rows, reps, seed, per_hand, pool=None, progress=print):
     """ROC AUC of PCR and PGR (H2) under each model choice, on :func:`subsample`'s grasps;
     the baseline and the six-push worst case are the scored values of the same grasps."""
     rng = np.random.default_rng(seed + 1)
@@ -350,7 +425,7 @@ def variants_table(rows, reps, seed, per_hand, progress=print):
         return lambda: {m: (idx, [rows[k][m + suffix] for k in idx]) for m in ("pcr", "pgr_h2")}
 
     runs = [("baseline", scored("")), ("task wrench: the six pushes, worst", scored("_6push")),
-            *((v[0], functools.partial(variant_values, rows, v, keep)) for v in VARIANTS)]
+            *((v[0], functools.partial(variant_values, rows, v, keep, pool)) for v in VARIANTS)]
     table = []
     for name, values in runs:
         t0 = time.perf_counter()
@@ -369,47 +444,45 @@ def variants_table(rows, reps, seed, per_hand, progress=print):
     return table
 
 
-def _linf(grasp) -> float:
-    """Ferrari-Canny L-infinity (4-edge cones) where nc <= LINF_MAX_NC, else NaN: the convex
-    hull of its Minkowski sum of 4^nc points in 6-D takes ~1 s at nc = 4 and ~20 s at 6."""
-    from jaxgrasp import measures
-
-    if grasp.nc > LINF_MAX_NC:
-        return float("nan")
-    return float(measures.ferrari_canny(grasp, 1.0, norm="Linf", n_edges=4))
-
-
-def auc(score_, label_) -> float:
-    """ROC AUC: P(score of a success > score of a failure), ties counted half."""
+def auc(score_, label_):
+    """ROC AUC, P(score of a success > score of a failure) with ties counted half, of each
+    row of ``score_`` and ``label_`` (a float for 1-D inputs; NaN without both classes)."""
     from scipy.stats import rankdata
 
-    pos = np.asarray(label_, bool)
-    n1, n0 = pos.sum(), (~pos).sum()
-    if n1 == 0 or n0 == 0:
-        return float("nan")
-    r = rankdata(score_)
-    return float((r[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+    s, pos = np.atleast_2d(score_), np.atleast_2d(np.asarray(label_, bool))
+    n1 = pos.sum(axis=1)
+    n0 = pos.shape[1] - n1
+    r = rankdata(s, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where((n1 > 0) & (n0 > 0),
+                       ((r * pos).sum(axis=1) - n1 * (n1 + 1) / 2) / (n1 * n0), np.nan)
+    return float(out[0]) if np.ndim(score_) == 1 else out
 
 
-def spearman(x, y) -> float:
-    from scipy.stats import spearmanr
+def spearman(x, y):
+    """Spearman rho of each row of ``x`` and ``y`` (a float for 1-D inputs; NaN for fewer
+    than 3 grasps or a constant row)."""
+    from scipy.stats import rankdata
 
-    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:  # too few, or a constant: no rho
-        return float("nan")
-    return float(spearmanr(x, y).statistic)
+    rx, ry = (rankdata(np.atleast_2d(v), axis=1) for v in (x, y))
+    rx, ry = rx - rx.mean(axis=1, keepdims=True), ry - ry.mean(axis=1, keepdims=True)
+    den = np.sqrt((rx * rx).sum(axis=1) * (ry * ry).sum(axis=1))
+    ok = (rx.shape[1] >= 3) & (np.ptp(np.atleast_2d(x), axis=1) > 0) & (
+        np.ptp(np.atleast_2d(y), axis=1) > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(ok, (rx * ry).sum(axis=1) / den, np.nan)
+    return float(out[0]) if np.ndim(x) == 1 else out
 
 
 def with_interval(fn, x, y, rng, reps=1000):
-    """fn(x, y) and the bootstrap 95 % percentile interval over resampled grasps."""
+    """fn(x, y) and the bootstrap 95 % percentile interval over resampled grasps (``fn`` of
+    row-stacked resamples, one row per resample)."""
     x, y = np.asarray(x), np.asarray(y)
     if len(x) < 2:
         return float("nan"), float("nan"), float("nan")
     value = fn(x, y)
-    boot = []
-    for _ in range(reps):
-        idx = rng.integers(len(x), size=len(x))
-        boot.append(fn(x[idx], y[idx]))
-    boot = np.asarray(boot)
+    idx = rng.integers(len(x), size=(reps, len(x)))
+    boot = fn(x[idx], y[idx])
     boot = boot[np.isfinite(boot)]
     lo, hi = (np.percentile(boot, [2.5, 97.5]) if boot.size else (np.nan, np.nan))
     return value, float(lo), float(hi)
@@ -464,7 +537,7 @@ def _write_csv(scored, path):
         w = csv.writer(f)
         w.writerow(fields)
         for r in scored:
-            w.writerow([r["i"], r["hand"], r["shape"], " ".join(f"{s:.4f}" for s in r["size"]),
+            w.writerow([r["i"], r["hand"], r.get("mesh") or r["shape"], " ".join(f"{s:.4f}" for s in r["size"]),
                         f"{r['mass']:.4f}", f"{r['effort']:.3f}", r["nc"],
                         *[f"{r[m]:.6g}" for m in MEASURES],
                         *[r["status"].get(m, "") for m in WITH_STATUS], int(r["success"]),
@@ -562,6 +635,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=max(1, len(os.sched_getaffinity(0))))
     ap.add_argument("--hands", nargs="+", default=list(HANDS), choices=list(HANDS))
+    ap.add_argument("--no-meshes", action="store_true",
+                    help="primitives only (no robosuite object meshes)")
     ap.add_argument("--bootstrap", type=int, default=1000)
     ap.add_argument("--variant-grasps", type=int, default=300,
                     help="scored grasps per hand (seeded) in the model-choice table")
@@ -586,6 +661,8 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
+    # one BLAS thread per worker: the workers and this process share the cores
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=ctx,
                                                 initializer=_init_worker) as pool:
         if args.stored:
@@ -594,16 +671,16 @@ def main(argv=None):
                 rows = list(pool.map(relabel, rows, chunksize=4))
         else:
             n = 24 if args.quick else args.n
-            specs = [sample(i, args.seed, args.hands) for i in range(n)]
+            specs = [sample(i, args.seed, args.hands, not args.no_meshes) for i in range(n)]
             rows = list(pool.map(simulate, specs, chunksize=4))
-    print(f"simulated and labelled {len(rows)} grasps in {time.perf_counter() - t0:.0f} s",
-          flush=True)
-    tmp = args.out / "sim_success_grasps.json.tmp"
-    tmp.write_text(json.dumps([{k: r[k] for k in STORED + LABELS if k in r} for r in rows]))
-    os.replace(tmp, args.out / "sim_success_grasps.json")
-    score(rows, EXACT_NC[:1] if args.quick else EXACT_NC)  # --quick: one exact program
-    variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed,
-                                                    args.variant_grasps)
+        print(f"simulated and labelled {len(rows)} grasps in {time.perf_counter() - t0:.0f} s",
+              flush=True)
+        tmp = args.out / "sim_success_grasps.json.tmp"
+        tmp.write_text(json.dumps([{k: r[k] for k in STORED + LABELS if k in r} for r in rows]))
+        os.replace(tmp, args.out / "sim_success_grasps.json")
+        score(rows, EXACT_NC[:1] if args.quick else EXACT_NC, pool)  # --quick: one exact
+        variants = () if args.quick else variants_table(rows, args.bootstrap, args.seed,
+                                                        args.variant_grasps, pool)
     table = report(rows, args.out, args.bootstrap, args.seed, time.perf_counter() - t0,
                    variants)
     for t in table:

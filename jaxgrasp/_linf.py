@@ -103,7 +103,8 @@ def _choices(w):
 def linf_epsilon(w, *, rtol: float = 1e-10, block: int = 1 << 15) -> float:
     """``max(0, min_u h_W(u))`` over the candidate facet normals u of W: the L-infinity
     Ferrari-Canny epsilon of the primitive wrenches ``w`` (n, m, 6), m >= 3, ordered around
-    each cone; 0 when W is not full-dimensional or the origin is on its boundary."""
+    each cone; 0 when W is not full-dimensional or the origin is on its boundary (up to the
+    rounding of the supports, ``16 eps n max|w|``)."""
     w = np.asarray(w, float)
     n, m, _ = w.shape
     # flat W (rank < 6, the same test as the L1 epsilon's): 0, not the rounding of a 0
@@ -159,4 +160,5 @@ def linf_epsilon(w, *, rtol: float = 1e-10, block: int = 1 << 15) -> float:
                             evaluate(Y, nxt, k)
                         else:
                             partial.setdefault((deg + k, nxt), []).append(Y)
-    return 0.0 if not np.isfinite(best) else max(best, 0.0)
+    # below the rounding of the supports (|u . w| <= max |w|): the origin is on the boundary
+    return 0.0 if not best > 16 * np.finfo(float).eps * np.abs(w).max() * n else float(best)

@@ -19,9 +19,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.mark.timeout(600)
 def test_quick_run_writes_finite_scores_and_labels(tmp_path):
-    # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when a simulation warns
+    # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when a simulation warns;
+    # --no-meshes: the test extras do not install robosuite's object meshes
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
-                        "--out", str(tmp_path), "--bootstrap", "50"],
+                        "--no-meshes", "--out", str(tmp_path), "--bootstrap", "50"],
                        capture_output=True, text=True, timeout=540, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     for name in ("sim_success.md", "sim_success.csv", "sim_success.png",
@@ -47,8 +48,8 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
                     assert value in ("CONVERGED", "INFEASIBLE"), (key, value)
                 continue
             # documented gaps: the exact PGR only where nc <= 6 with --quick (10 in the
-            # default run), L-infinity where nc <= 4
-            if (key == "pgr_exact" and nc > 6) or (key == "fc_linf" and nc > 4):
+            # default run), L-infinity where nc <= 10
+            if (key == "pgr_exact" and nc > 6) or (key == "fc_linf" and nc > 10):
                 assert value == "nan"
                 continue
             assert math.isfinite(float(value)), (key, value)

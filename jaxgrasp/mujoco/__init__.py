@@ -2,7 +2,7 @@
 
 Load a hand model (MJCF: the Shadow Hand shipped in the ``mujoco-mjx`` wheel, the PSYONIC
 Ability and Schunk SVH hands shipped in ``robosuite-models``, or any MJCF path), place a box,
-cylinder or sphere relative to the palm, close the hand in simulation until it holds the
+cylinder, sphere or mesh relative to the palm, close the hand in simulation until it holds the
 object under gravity, and read MuJoCo's hand-object contacts into a :class:`jaxgrasp.Grasp`:
 contact points and inward normals, the hand Jacobian of the contact points restricted to the
 hand's joints, the actuation matrix S from the actuator transmissions and the joint equality
