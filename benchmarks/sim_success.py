@@ -298,9 +298,10 @@ def score(rows, exact_nc=EXACT_NC, pool=None, progress=print):
     # the largest first: the longest jobs start while the others fill in
     linf = {k: submit(fc_linf, g)
             for k, g in sorted(pairs, key=lambda p: -p[1].nc) if g.nc <= LINF_MAX_NC}
-    for name in sorted({rows[k]["hand"] for k, _ in pairs}):
-        sel = [(k, g) for k, g in pairs if rows[k]["hand"] == name]
+
+    def one_hand(name):
         t0 = time.perf_counter()
+        sel = [(k, g) for k, g in pairs if rows[k]["hand"] == name]
         batch, mask, params = hand_problem(rows, sel)
         res = robustness(batch, mask, params, pushes=True)
         exact = (np.full(len(sel), np.nan), np.full(len(sel), "", dtype=object))
@@ -322,11 +323,26 @@ def score(rows, exact_nc=EXACT_NC, pool=None, progress=print):
         for j, (k, g) in enumerate(sel):
             rows[k].update({m: float(v[j]) for m, v in vals.items()})
             rows[k]["status"] = {m: str(st[j]) for m, (_, st) in res.items() if st[j]}
-        progress(f"scored {len(sel)} {name} grasps in {time.perf_counter() - t0:.1f} s")
+        return f"scored {len(sel)} {name} grasps in {time.perf_counter() - t0:.1f} s"
+
+    for line in by_hand(one_hand, sorted({rows[k]["hand"] for k, _ in pairs})):
+        progress(line)
     t0 = time.perf_counter()
     for k, _ in pairs:
         rows[k]["fc_linf"] = linf[k].result() if k in linf else float("nan")
     progress(f"Ferrari-Canny L-infinity: waited {time.perf_counter() - t0:.1f} s for it")
+
+
+# hands scored at once, each in a thread of this process: JAX compiles and runs without the
+# GIL, and one hand's programs keep about one core busy
+HAND_THREADS = 2
+
+
+def by_hand(fn, names):
+    """``fn(name)`` for each hand, ``HAND_THREADS`` at a time; the results in ``names``'
+    order (each hand's results depend on its own grasps only)."""
+    with concurrent.futures.ThreadPoolExecutor(HAND_THREADS) as threads:
+        return list(threads.map(fn, names))
 
 
 class _Done:
@@ -398,8 +414,8 @@ def variant_values(rows, variant, keep, pool=None):
     if name not in _REPLAYED:
         _REPLAYED[name] = dict(grasps_of(rows, keep, pool, **replay)) if replay else {}
     changed = _REPLAYED[name]
-    out = {"pcr": ([], []), "pgr_h2": ([], [])}
-    for hand in sorted({rows[k]["hand"] for k in keep}):
+
+    def one_hand(hand):
         base = [(k, g) for k, g in _REPLAYED["baseline"] if rows[k]["hand"] == hand]
         sel = [(k, changed.get(k, g)) for k, g in base if not replay or k not in keep
                or k in changed]
@@ -408,9 +424,15 @@ def variant_values(rows, variant, keep, pool=None):
         batch, mask, params = hand_problem(rows, sel, nc=max(g.nc for _, g in base),
                                            **pchange)
         on = np.array([k in keep for k, _ in sel])
-        for m, (v, _) in robustness(batch, mask & on[:, None], params, convention).items():
-            out[m][0].extend(k for k, _ in sel if k in keep)
-            out[m][1].extend(v[on].tolist())
+        return [k for k, _ in sel if k in keep], {
+            m: v[on] for m, (v, _) in robustness(batch, mask & on[:, None], params,
+                                                 convention).items()}
+
+    out = {"pcr": ([], []), "pgr_h2": ([], [])}
+    for ks, vals in by_hand(one_hand, sorted({rows[k]["hand"] for k in keep})):
+        for m, v in vals.items():
+            out[m][0].extend(ks)
+            out[m][1].extend(v.tolist())
     return out
 
 
