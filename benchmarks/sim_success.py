@@ -559,8 +559,9 @@ def _write_csv(scored, path):
         w = csv.writer(f)
         w.writerow(fields)
         for r in scored:
-            w.writerow([r["i"], r["hand"], r.get("mesh") or r["shape"], " ".join(f"{s:.4f}" for s in r["size"]),
-                        f"{r['mass']:.4f}", f"{r['effort']:.3f}", r["nc"],
+            w.writerow([r["i"], r["hand"], r.get("mesh") or r["shape"],
+                        " ".join(f"{s:.4f}" for s in r["size"]), f"{r['mass']:.4f}",
+                        f"{r['effort']:.3f}", r["nc"],
                         *[f"{r[m]:.6g}" for m in MEASURES],
                         *[r["status"].get(m, "") for m in WITH_STATUS], int(r["success"]),
                         f"{r['weakest']:.4g}", *[f"{x:.4g}" for x in r["force"]],

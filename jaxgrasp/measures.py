@@ -2,7 +2,8 @@
 
 Batched over the grasp's leading axes and jit-compiled, except the Ferrari-Canny epsilon,
 computed one grasp at a time on the host (L1: a convex hull, qhull through
-``scipy.spatial.ConvexHull``; L-infinity: an enumeration of facet normals in NumPy). G is the grasp matrix of :func:`jaxgrasp.grasp_matrix` (rows force, then moment
+``scipy.spatial.ConvexHull``; L-infinity: an enumeration of facet normals in NumPy). G is the
+grasp matrix of :func:`jaxgrasp.grasp_matrix` (rows force, then moment
 about the grasp's ``center``, in the grasp's own units: with lengths in mm the moment rows
 are in N mm, so the G-based measures mix units exactly as SynGrasp's do).
 
