@@ -91,10 +91,11 @@ def sample(i: int, seed: int, hands, meshes: bool = True) -> dict:
     rng = np.random.default_rng([seed, i])
     hand = hands[i % len(hands)]
     shape = ("sphere", "box", "cylinder", "mesh")[rng.integers(4 if meshes else 3)]
-    mesh = None
+    mesh = path = None
     if shape == "mesh":
         mesh = MESHES[rng.integers(len(MESHES))]
-        unit = jgm.bounding_radius(jgm.GraspObject("mesh", (1.0,), mesh=mesh_file(mesh)))
+        path = mesh_file(mesh)
+        unit = jgm.bounding_radius(jgm.GraspObject("mesh", (1.0,), mesh=path))
         size = [rng.uniform(*MESH_RADIUS) / unit]
     elif shape == "sphere":
         size = [rng.uniform(0.015, 0.035)]
@@ -105,8 +106,7 @@ def sample(i: int, seed: int, hands, meshes: bool = True) -> dict:
     q = rng.standard_normal(4)
     pos = np.asarray(HANDS[hand]["pos"]) + rng.uniform(-0.015, 0.015, 3)
     if HANDS[hand]["face"] is not None:  # the offset along the palm normal: away from it
-        radius = jgm.bounding_radius(jgm.GraspObject(
-            shape, tuple(size), mesh=None if mesh is None else mesh_file(mesh)))
+        radius = jgm.bounding_radius(jgm.GraspObject(shape, tuple(size), mesh=path))
         pos[1] = HANDS[hand]["face"] + radius + CLEARANCE + rng.uniform(0.0, 0.015)
     return dict(i=i, hand=hand, shape=shape, size=[float(s) for s in size], mesh=mesh,
                 mass=float(np.exp(rng.uniform(np.log(0.02), np.log(0.5)))),
@@ -294,10 +294,10 @@ def score(rows, exact_nc=EXACT_NC, pool=None, progress=print):
 
     pairs = grasps_of(rows, pool=pool)
     _REPLAYED["baseline"] = pairs
-    submit = pool.submit if pool is not None else _run_now
     # the largest first: the longest jobs start while the others fill in
-    linf = {k: submit(fc_linf, g)
-            for k, g in sorted(pairs, key=lambda p: -p[1].nc) if g.nc <= LINF_MAX_NC}
+    linf_todo = [(k, g) for k, g in sorted(pairs, key=lambda p: -p[1].nc)
+                 if g.nc <= LINF_MAX_NC]
+    linf = {k: pool.submit(fc_linf, g) for k, g in linf_todo} if pool is not None else {}
 
     def one_hand(name):
         t0 = time.perf_counter()
@@ -328,8 +328,10 @@ def score(rows, exact_nc=EXACT_NC, pool=None, progress=print):
     for line in by_hand(one_hand, sorted({rows[k]["hand"] for k, _ in pairs})):
         progress(line)
     t0 = time.perf_counter()
+    linf = ({k: job.result() for k, job in linf.items()} if pool is not None else
+            {k: fc_linf(g) for k, g in linf_todo})
     for k, _ in pairs:
-        rows[k]["fc_linf"] = linf[k].result() if k in linf else float("nan")
+        rows[k]["fc_linf"] = linf.get(k, float("nan"))
     progress(f"Ferrari-Canny L-infinity: waited {time.perf_counter() - t0:.1f} s for it")
 
 
@@ -343,20 +345,6 @@ def by_hand(fn, names):
     order (each hand's results depend on its own grasps only)."""
     with concurrent.futures.ThreadPoolExecutor(HAND_THREADS) as threads:
         return list(threads.map(fn, names))
-
-
-class _Done:
-    """A finished job (``concurrent.futures.Future``'s ``result``)."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def result(self):
-        return self.value
-
-
-def _run_now(fn, *args):
-    return _Done(fn(*args))
 
 
 def fc_linf(grasp) -> float:

@@ -30,6 +30,15 @@ import itertools
 import numpy as np
 
 D = 6  # wrench space
+
+
+def spans_wrench_space(points) -> bool:
+    """Whether the rows of ``points`` (k, 6) span the wrench space, to a rank tolerance of
+    1e-9 of their largest entry (the flat-W test of both Ferrari-Canny epsilons: a flat W
+    has epsilon 0, not the rounding of a 0)."""
+    points = np.asarray(points, float)
+    return points.shape[0] >= D and np.linalg.matrix_rank(
+        points, tol=1e-9 * np.abs(points).max()) == D
 _BASIS = {k: list(itertools.combinations(range(D), k)) for k in range(D + 1)}
 _INDEX = {k: {idx: i for i, idx in enumerate(b)} for k, b in _BASIS.items()}
 
@@ -107,8 +116,7 @@ def linf_epsilon(w, *, rtol: float = 1e-10, block: int = 1 << 15) -> float:
     rounding of the supports, ``16 eps n max|w|``)."""
     w = np.asarray(w, float)
     n, m, _ = w.shape
-    # flat W (rank < 6, the same test as the L1 epsilon's): 0, not the rounding of a 0
-    if n < 2 or np.linalg.matrix_rank(w.reshape(-1, D), tol=1e-9 * np.abs(w).max()) < D:
+    if n < 2 or not spans_wrench_space(w.reshape(-1, D)):
         return 0.0
     choices = _choices(w)
     verts = np.concatenate([np.zeros((n, 1, D)), w], axis=1)  # (n, m + 1, 6)

@@ -43,7 +43,7 @@ import numpy as np
 from jaxgrasp._batching import blocked_vmap
 from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
 from jaxgrasp._checks import check_mask
-from jaxgrasp._linf import linf_epsilon, n_candidates
+from jaxgrasp._linf import linf_epsilon, n_candidates, spans_wrench_space
 
 __all__ = [
     "ferrari_canny",
@@ -186,7 +186,7 @@ def _hull_epsilon(points):
     """Distance from the origin to the boundary of conv(points) (0 if not strictly inside)."""
     from scipy.spatial import ConvexHull, QhullError
 
-    if points.shape[0] < 7 or np.linalg.matrix_rank(points, tol=1e-9 * np.abs(points).max()) < 6:
+    if points.shape[0] < 7 or not spans_wrench_space(points):
         return 0.0
     try:
         hull = ConvexHull(points)

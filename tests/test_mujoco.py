@@ -318,14 +318,13 @@ def test_mesh_object_is_the_box_it_describes(tmp_path):
     # (the STL stores float32 coordinates)
     assert jgm.bounding_radius(mesh) == pytest.approx(jgm.bounding_radius(box), rel=1e-6)
     shadow = jgm.load_hand("shadow")
-    inertia = []
-    for obj in (mesh, box):
-        model, _, oid, _ = jgm.simulate_grasp(shadow, obj, close_time=0.01, settle_time=0.01,
-                                              hold_time=0.01)
-        inertia.append(model.body_inertia[oid].copy())
-    np.testing.assert_allclose(np.sort(inertia[0]), np.sort(inertia[1]), rtol=1e-6)
     grasp, info = jgm.grasp_from_sim(shadow, mesh)
     assert info.held and grasp.nc >= 2, info
+    inertia = []
+    for obj in (mesh, box):
+        model, _, oid = jgm.stored_scene(shadow, obj, info.object_pose, info.qpos)
+        inertia.append(model.body_inertia[oid].copy())
+    np.testing.assert_allclose(np.sort(inertia[0]), np.sort(inertia[1]), rtol=1e-6)
     g, _ = jgm.grasps_from_qpos(shadow, mesh, info.object_pose, info.qpos)
     assert g.nc == grasp.nc
     np.testing.assert_allclose(np.asarray(g.points), np.asarray(grasp.points), atol=5e-4)
