@@ -75,6 +75,21 @@ def pytest_configure(config):
     config.addinivalue_line("filterwarnings", "error")
 
 
+# The test files with the most test time (docs/performance.md, "The test suite"), longest
+# first: the two workers take one file at a time (--dist loadfile), and a long file that
+# starts last keeps one worker busy after the other has run out of files. The other files
+# follow in their usual order.
+SLOWEST_FIRST = ("test_scale.py", "test_search.py", "test_db_cli.py", "test_grad.py",
+                 "test_paper.py", "test_readme.py", "test_sim_success.py", "test_engine.py",
+                 "test_padding.py", "test_queue.py", "test_reference_values.py",
+                 "test_hand_models.py", "test_design.py", "test_properties.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop JAX's compiled programs after each test module: the gradient and design tests
