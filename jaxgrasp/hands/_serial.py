@@ -163,7 +163,7 @@ class Finger:
         base = jnp.eye(4) if base is None else _shaped(base, (4, 4), "base")
         fixed = [dh_transform(*dh[j]) for j in range(n)]
         origins = jnp.stack([base] + fixed[:-1])
-        alpha, a, theta, d = dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3]
+        a, theta, d = dh[:, 1], dh[:, 2], dh[:, 3]
         zero = jnp.zeros_like(a)
         start = jnp.stack([zero, zero, d], -1)
         end = jnp.stack([a * jnp.cos(theta), a * jnp.sin(theta), d], -1)
