@@ -413,6 +413,15 @@ def main(argv=None) -> int:
         except ValueError as err:
             print(f"jaxgrasp: error: {err}", file=sys.stderr)
             return EXIT_USAGE
+    if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
+        # a word where a command goes is a command misspelt, not an argument of the demo
+        import difflib
+
+        close = difflib.get_close_matches(argv[0], COMMANDS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        print(f"jaxgrasp: error: unknown command {argv[0]!r} (expected one of "
+              f"{', '.join(COMMANDS)}, or demo options){hint}", file=sys.stderr)
+        return EXIT_USAGE
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["demo"] + argv  # `jaxgrasp [demo options]` is `jaxgrasp demo [options]`
     args = build_parser().parse_args(argv)
