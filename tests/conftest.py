@@ -78,7 +78,9 @@ def pytest_configure(config):
 # The test files with the most test time (docs/performance.md, "The test suite"), longest
 # first: the two workers take one file at a time (--dist loadfile), and a long file that
 # starts last keeps one worker busy after the other has run out of files. The other files
-# follow in their usual order.
+# follow in their usual order. pyproject.toml's --no-loadscope-reorder keeps this order:
+# without it, xdist hands out the files with the most tests first, and the subprocess-heavy
+# files of few tests (test_scale.py, test_sim_success.py) start last.
 SLOWEST_FIRST = ("test_scale.py", "test_search.py", "test_db_cli.py", "test_grad.py",
                  "test_paper.py", "test_readme.py", "test_sim_success.py", "test_engine.py",
                  "test_padding.py", "test_queue.py", "test_reference_values.py",
