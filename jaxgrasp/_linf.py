@@ -30,6 +30,8 @@ import itertools
 import numpy as np
 
 D = 6  # wrench space
+_BASIS = {k: list(itertools.combinations(range(D), k)) for k in range(D + 1)}
+_INDEX = {k: {idx: i for i, idx in enumerate(b)} for k, b in _BASIS.items()}
 
 
 def spans_wrench_space(points) -> bool:
@@ -39,8 +41,6 @@ def spans_wrench_space(points) -> bool:
     points = np.asarray(points, float)
     return points.shape[0] >= D and np.linalg.matrix_rank(
         points, tol=1e-9 * np.abs(points).max()) == D
-_BASIS = {k: list(itertools.combinations(range(D), k)) for k in range(D + 1)}
-_INDEX = {k: {idx: i for i, idx in enumerate(b)} for k, b in _BASIS.items()}
 
 
 def _permutation_sign(seq) -> int:
