@@ -396,8 +396,8 @@ def variant_values(rows, variant, keep, pool=None):
     """PCR and PGR (H2, h = 3) of the grasps ``keep`` (row indices) under one model choice:
     {measure: (row indices, values)}. Each hand's batch is the baseline's (every scored
     grasp, the same padding) with the grasps outside ``keep`` masked off, so that a choice
-    that keeps the shapes (all but S and the convention) reuses the baseline's programs; a
-    replay that changes nz (S) gets a batch of ``keep`` alone."""
+    that keeps the shapes (all but S; the convention is data of the programs) reuses the
+    baseline's programs; a replay that changes nz (S) gets a batch of ``keep`` alone."""
     name, pchange, replay, convention = variant
     if name not in _REPLAYED:
         _REPLAYED[name] = dict(grasps_of(rows, keep, pool, **replay)) if replay else {}

@@ -166,7 +166,7 @@ def _chunked(grasp, params, states, convention, chunk):
     return unsplit(out, n)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk", "n_dev"))
+@functools.partial(jax.jit, static_argnames=("chunk", "n_dev"))
 def quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     """One configuration per grasp for a batch of grasps, split over ``n_dev`` devices."""
     n = grasp.points.shape[0]
@@ -174,12 +174,12 @@ def quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     if n_dev == 1:
         return _chunked(grasp, params, states, convention, chunk)
     per = -(-n // n_dev)  # grasps per device
-    sharded = per_device(lambda g, p, st: _chunked(g, p, st, convention, min(chunk, per)),
-                         n_dev, (True, True, True))
-    return unsplit(sharded(*split((grasp, params, states), per)), n)
+    sharded = per_device(lambda g, p, st, conv: _chunked(g, p, st, conv, min(chunk, per)),
+                         n_dev, (True, True, True, False))
+    return unsplit(sharded(*split((grasp, params, states), per), convention), n)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "rank_rtol"))
+@functools.partial(jax.jit, static_argnames=("rank_rtol",))
 def basis_one(grasp, states, convention, rank_rtol):
     """``(f0, E, ycols, feasible)`` of one configuration of one grasp."""
     pb, _, feasible = setup(prepare(grasp, QualityParams(), convention, tables=False),

@@ -134,7 +134,7 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
 
 
 @functools.partial(jax.jit,
-                   static_argnames=("convention", "chunk", "prune", "n_dev", "n_active"))
+                   static_argnames=("chunk", "prune", "n_dev", "n_active"))
 def pgr_table(grasp, params, table, mask, convention, chunk, prune, n_dev, n_active=None):
     """The search over the rows of ``table``; ``n_active``: the most non-detached contacts of
     a row (H2: h), or None."""
@@ -143,7 +143,7 @@ def pgr_table(grasp, params, table, mask, convention, chunk, prune, n_dev, n_act
                      n_active)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk", "prune", "n_dev"))
+@functools.partial(jax.jit, static_argnames=("chunk", "prune", "n_dev"))
 def pgr_enumerate(grasp, params, free, mask, convention, chunk, prune, n_dev):
     """The search over 3^m configurations of each grasp's ``free`` contacts: exact (all
     free) and H1 (free from the PCR forces) share this compiled program."""

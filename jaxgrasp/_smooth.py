@@ -26,7 +26,7 @@ def all_configurations(nc: int) -> np.ndarray:
     return (digits + 1).astype(np.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("convention", "chunk"))
+@functools.partial(jax.jit, static_argnames=("chunk",))
 def smooth_batch(grasp, params, table, temperature, convention, chunk, contact_mask):
     """:class:`SmoothResult` of each grasp of a batch (leading axis) over the rows of
     ``table``; a row that attaches or slides a padded contact (``contact_mask`` False) is

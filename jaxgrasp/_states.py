@@ -18,7 +18,15 @@ ATTACHED, SLIDING, DETACHED = 1, 2, 3
 CONVENTIONS = ("paper", "syngrasp")
 
 
-def selection_bases(normals, frames, stiffness, convention: str):
+def convention_code(convention: str) -> np.int32:
+    """``convention`` as program data (0 paper, 1 syngrasp): the compiled programs take it as
+    an argument, so both conventions share one program."""
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    return np.int32(CONVENTIONS.index(convention))
+
+
+def selection_bases(normals, frames, stiffness, convention):
     """Per contact and state: force basis, stiffness and normal in that basis.
 
     The reduced force of contact i in state s is ``f_i`` (3,), its world force
@@ -34,29 +42,27 @@ def selection_bases(normals, frames, stiffness, convention: str):
     Args:
       normals: (nc, 3) unit normals. frames: (nc, 3, 3) contact frames [n, t, o].
       stiffness: (nc, 3) contact stiffness (tangential, tangential, normal).
-      convention: "paper" or "syngrasp".
+      convention: "paper" or "syngrasp", or its :func:`convention_code` (traced or not):
+        both sets of bases are built and the convention's is selected, element by element.
 
     Returns:
       B: (nc, 3, 3, 3) [contact, state-1, world axis, component]; k: (nc, 3, 3) stiffness of
       each component; nu: (nc, 3, 3) normal direction in component coordinates;
       mask: (nc, 3, 3) bool, component used.
     """
+    if isinstance(convention, str):
+        convention = convention_code(convention)
+    world = jnp.asarray(convention) == CONVENTIONS.index("syngrasp")
     nc = normals.shape[0]
     kt, ko, kn = stiffness[:, 0], stiffness[:, 1], stiffness[:, 2]
     zeros3 = jnp.zeros((nc, 3, 3))
     e0 = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), (nc, 3))
-    if convention == "paper":
-        B_att = frames
-        k_att = jnp.stack([kn, kt, ko], -1)
-        nu_att = e0
-        B_sl = frames * jnp.array([1.0, 0.0, 0.0])
-    elif convention == "syngrasp":
-        B_att = jnp.broadcast_to(jnp.eye(3), (nc, 3, 3))
-        k_att = jnp.stack([kt, ko, kn], -1)
-        nu_att = normals
-        B_sl = jnp.broadcast_to(jnp.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]), (nc, 3, 3))
-    else:
-        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    B_att = jnp.where(world, jnp.broadcast_to(jnp.eye(3), (nc, 3, 3)), frames)
+    k_att = jnp.where(world, jnp.stack([kt, ko, kn], -1), jnp.stack([kn, kt, ko], -1))
+    nu_att = jnp.where(world, normals, e0)
+    B_sl = jnp.where(world,
+                     jnp.broadcast_to(jnp.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]), (nc, 3, 3)),
+                     frames * jnp.array([1.0, 0.0, 0.0]))
     k_sl = jnp.stack([kn, jnp.zeros(nc), jnp.zeros(nc)], -1)
     B = jnp.stack([B_att, B_sl, zeros3], 1)
     k = jnp.stack([k_att, k_sl, jnp.zeros((nc, 3))], 1)

@@ -20,7 +20,7 @@ from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
 from jaxgrasp._prepare import all_attached, flatten, unflatten
 from jaxgrasp._result import QualityResult, SmoothResult
 from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
-from jaxgrasp._states import DETACHED, h1_free_contacts, h2_configurations
+from jaxgrasp._states import DETACHED, convention_code, h1_free_contacts, h2_configurations
 
 __all__ = ["EXACT_NC_LIMIT", "METHODS", "SMOOTH_NC_LIMIT", "configuration_quality",
            "internal_force_basis", "pcr", "pgr", "pgr_smooth"]
@@ -64,9 +64,9 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     params = checked_params(grasp, params, convention)
     chunk = check_chunk(chunk)
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
-    return unflatten(stored_program(quality_batched, (flat, fparams, all_attached(mask)),
-                                     convention=convention, chunk=chunk,
-                                     n_dev=n_devices(devices)), batch)
+    return unflatten(stored_program(quality_batched, (flat, fparams, all_attached(mask),
+                                                      convention_code(convention)),
+                                     chunk=chunk, n_dev=n_devices(devices)), batch)
 
 
 def pgr(
@@ -147,27 +147,28 @@ def pgr(
     n_dev = n_devices(devices)
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
     n = flat.points.shape[0]
+    code = convention_code(convention)
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, h))
         # each H2 candidate is solved on its h attached contacts (the others are detached)
-        found = stored_program(pgr_table, (flat, fparams, table, mask), convention=convention,
+        found = stored_program(pgr_table, (flat, fparams, table, mask, code),
                                chunk=min(chunk, table.shape[0]), prune=bool(prune),
                                n_dev=n_dev, n_active=h if h < nc else None)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask)),
-                                     convention=convention, chunk=1024, n_dev=n_dev)
+            pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask), code),
+                                     chunk=1024, n_dev=n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
                                                  float(eta_deg)))
-        found = stored_program(pgr_enumerate, (flat, fparams, free, mask),
-                               convention=convention, chunk=min(chunk, 3**nc),
+        found = stored_program(pgr_enumerate, (flat, fparams, free, mask, code),
+                               chunk=min(chunk, 3**nc),
                                prune=bool(prune), n_dev=n_dev)
     # the best configurations re-solved differentiably: the PCR's program (chunk and all)
-    res = stored_program(quality_batched, (flat, fparams, _uncommitted(found.states)),
-                         convention=convention, chunk=1024, n_dev=n_dev)
+    res = stored_program(quality_batched, (flat, fparams, _uncommitted(found.states), code),
+                         chunk=1024, n_dev=n_dev)
     return unflatten(searched_result(res, found), batch)
 
 
@@ -234,7 +235,7 @@ def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
     n = flat.points.shape[0]
     T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), batch).reshape(n)
-    res = smooth_batch(flat, fparams, jnp.asarray(table), T, convention,
+    res = smooth_batch(flat, fparams, jnp.asarray(table), T, convention_code(convention),
                        min(chunk, table.shape[0]), mask)
     return unflatten(res, batch)
 
@@ -268,7 +269,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
     n = flat.points.shape[0]
     states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
-    res = quality_batched(flat, fparams, states, convention, chunk, n_devices(devices))
+    res = quality_batched(flat, fparams, states, convention_code(convention), chunk,
+                          n_devices(devices))
     return unflatten(res, batch)
 
 
@@ -298,6 +300,7 @@ def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
     if grasp.batch_shape:
         raise ValueError(f"grasp: expected an unbatched grasp, got batch shape {grasp.batch_shape}")
     states = check_states(states, grasp)
-    f0, E, ycols, feasible = basis_one(grasp, states, convention, float(rank_rtol))
+    f0, E, ycols, feasible = basis_one(grasp, states, convention_code(convention),
+                                       float(rank_rtol))
     cols = np.asarray(ycols)
     return f0, E[:, cols], int(cols.sum()), bool(feasible)

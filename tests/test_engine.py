@@ -199,3 +199,24 @@ def test_exact_and_h1_share_one_compiled_search(ref_grasps):
         jaxgrasp.pgr(scaled, method="exact")
     assert "jit(pgr_enumerate)" in first.names
     assert "jit(pgr_enumerate)" not in seen.names
+
+
+def test_both_conventions_share_one_compiled_program(ref_grasps, syngrasp_values):
+    """The convention is data of the programs, not part of their signature: after the paper
+    convention's PCR and exact PGR, SynGrasp's builds nothing new and still gets its own
+    values (SynGrasp 2.2's BF result for nc = 4)."""
+    from jaxgrasp._cache import count_compilations
+
+    g = ref_grasps[4]
+    paper = jaxgrasp.pgr(g, convention="paper")
+    jaxgrasp.pcr(g, convention="paper")
+    with count_compilations() as seen:
+        syn = jaxgrasp.pgr(g, convention="syngrasp")
+        jaxgrasp.pcr(g, convention="syngrasp")
+    assert seen.programs == 0, seen.names
+    want = syngrasp_values["values"]["4"]["BF"]
+    np.testing.assert_allclose(float(syn.value), want["pgr"], rtol=1e-6)
+    assert syn.states.tolist() == want["best_states"]
+    paper_want = syngrasp_values["paper_convention"]["values"]["4"]["BF"]
+    np.testing.assert_allclose(float(paper.value), paper_want["pgr"], rtol=1e-6)
+    assert abs(float(syn.value) - float(paper.value)) > 1e-3 * float(paper.value)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxgrasp
-from jaxgrasp import _configuration, _pgr, _prepare, _search
+from jaxgrasp import _configuration, _pgr, _prepare, _search, _states
 from jaxgrasp import _newton
 from jaxgrasp._linalg import (
     UNROLL_MAX, spd_solve, spd_solve_many, spd_solve_many_batched, thin_qr,
@@ -148,11 +148,12 @@ def test_engine_calls_no_lapack(ref_grasps):
     g = ref_grasps[4]
     flat, fp, _, mask = _prepare.flatten(g, jaxgrasp.QualityParams(), np.ones(4, bool))
     free = jnp.ones((1, 4), bool)
+    paper = _states.convention_code("paper")
     texts = [
         str(jax.make_jaxpr(lambda: _pgr.pgr_enumerate(
-            flat, fp, free, mask, convention="paper", chunk=81, prune=True, n_dev=1))()),
+            flat, fp, free, mask, paper, chunk=81, prune=True, n_dev=1))()),
         str(jax.make_jaxpr(lambda: _configuration.quality_batched(
-            flat, fp, _prepare.all_attached(mask), convention="paper", chunk=8, n_dev=1))()),
+            flat, fp, _prepare.all_attached(mask), paper, chunk=8, n_dev=1))()),
     ]
     lapack = ("cholesky", "qr", "geqrf", "householder_product", "svd", "eigh", "lu",
               "triangular_solve", "schur")
