@@ -153,10 +153,12 @@ class Prepared:
     invalid: jax.Array  # bool: finite but invalid input (status INVALID)
 
 
-def prepare(grasp: Grasp, params: QualityParams, convention: str,
+def prepare(grasp: Grasp, params: QualityParams, convention,
             tables: bool = True) -> Prepared:
-    """What all configurations of a grasp share; ``tables``: the per-state product tables
-    (worth it for a search over many configurations, not for one configuration)."""
+    """What all configurations of a grasp share; ``convention``: a name or its
+    ``_states.convention_code`` (the compiled programs pass the code, traced);
+    ``tables``: the per-state product tables (worth it for a search over many
+    configurations, not for one configuration)."""
     nc, nq = grasp.nc, grasp.nq
     per = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float64), (nc,))  # noqa: E731
     leaves = [grasp.points, grasp.normals, grasp.center, grasp.J, grasp.S,
