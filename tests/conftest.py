@@ -92,16 +92,36 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
+def _must_release() -> bool:
+    """Whether this process is near a limit: Linux's 65,530 memory maps per process (each
+    compiled program maps a few hundred, jaxgrasp._setup), or a share of the memory that
+    leaves room for the other worker and the subprocesses. Without /proc: always."""
+    try:
+        with open("/proc/self/maps") as f:
+            maps = sum(1 for _ in f)
+        with open("/proc/self/status") as f:
+            rss_kb = next(int(ln.split()[1]) for ln in f if ln.startswith("VmRSS:"))
+    except (OSError, StopIteration, ValueError):
+        return True
+    return maps >= RELEASE_AT_MAPS or rss_kb >= RELEASE_AT_RSS_GB * 2**20
+
+
+RELEASE_AT_MAPS = 25_000
+RELEASE_AT_RSS_GB = 4
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop JAX's compiled programs after each test module: the gradient and design tests
-    compile many large programs, and one process holding them all grew large enough that an
-    XLA compilation later in the run crashed (segfault in backend_compile, 2-core CI)."""
+    """Drop JAX's compiled programs after a test module when the process nears a limit: one
+    process that held every program of the gradient and design tests crashed in a later
+    XLA compilation (segfault in backend_compile, 2-core CI). Below the limits the next
+    modules reuse the programs in memory instead of tracing and loading them again."""
     yield
-    jax.clear_caches()
-    import gc
+    if _must_release():
+        jax.clear_caches()
+        import gc
 
-    gc.collect()
+        gc.collect()
 
 
 @pytest.fixture

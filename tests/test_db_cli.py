@@ -139,8 +139,8 @@ def _check_resumed(out, dbf, before, every):
 @pytest.mark.timeout(900)
 def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
     dbf = tmp_path / "db.h5"
-    r = _cli("example-db", dbf, "--n", 1200, "--nc-min", 3, "--nc-max", 4, "--seed", 3)
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main("example-db", dbf, "--n", 1200, "--nc-min", 3, "--nc-max", 4, "--seed", 3)
+    assert rc == 0, err
     out = tmp_path / "pcr.h5"
     cmd = [sys.executable, "-m", "jaxgrasp", "score", str(dbf), "--out", str(out), "--method",
            "pcr", "--chunk", "8", "--quiet"]
@@ -154,17 +154,16 @@ def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err, err
     stopped = scoring.read_results(out)
     assert 3 * 8 <= len(stopped["index"]) < 1200 and len(stopped["index"]) % 8 == 0
-    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, env=env,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main(*cmd[3:], "--resume")  # the same command, in this process
+    assert rc == 0, err
     _check_resumed(out, dbf, stopped, every=7)
 
 
 @pytest.mark.timeout(900)
 def test_cli_end_to_end_kill_and_resume(tmp_path):
     big = tmp_path / "big.h5"
-    r = _cli("example-db", big, "--n", 3000, "--nc-min", 3, "--nc-max", 4, "--seed", 2)
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main("example-db", big, "--n", 3000, "--nc-min", 3, "--nc-max", 4, "--seed", 2)
+    assert rc == 0, err
     out = tmp_path / "pcr.h5"
     env = dict(os.environ, JAXGRASP_CPU_DEVICES="1")
     proc = subprocess.Popen([sys.executable, "-m", "jaxgrasp", "score", str(big), "--out",
@@ -187,25 +186,29 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
     killed = scoring.read_results(out)  # still readable: the committed chunks
     n_killed = len(killed["index"])
     assert 3 * 8 <= n_killed < 3000 and np.all(np.isfinite(killed["value"]))
-    r = _cli("score", big, "--out", out, "--method", "pcr", "--chunk", 8, "--resume", "--quiet")
-    assert r.returncode == 0, r.stderr
+    # the resume, the other formats and the plot in this process (the command's main, as
+    # the killed run in its own process above): they reuse each other's compiled programs
+    rc, err = _run_main("score", big, "--out", out, "--method", "pcr", "--chunk", 8, "--resume",
+                        "--quiet")
+    assert rc == 0, err
     resumed = _check_resumed(out, big, killed, every=97)
     # CSV output, then the plot
     csv = tmp_path / "pcr.csv"
-    r = _cli("score", big, "--out", csv, "--method", "pcr", "--chunk", 512, "--quiet")
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main("score", big, "--out", csv, "--method", "pcr", "--chunk", 512, "--quiet")
+    assert rc == 0, err
     # other chunk size and device count: the same values to rounding
     np.testing.assert_allclose(scoring.read_results(csv)["value"], resumed["value"], rtol=1e-11)
     assert not (tmp_path / "pcr.csv.ckpt.h5").exists()
     if importlib.util.find_spec("pyarrow") is not None:
         pq = tmp_path / "pcr.parquet"
-        r = _cli("score", big, "--out", pq, "--method", "pcr", "--chunk", 512, "--quiet")
-        assert r.returncode == 0, r.stderr
+        rc, err = _run_main("score", big, "--out", pq, "--method", "pcr", "--chunk", 512,
+                            "--quiet")
+        assert rc == 0, err
         got = scoring.read_results(pq)
         np.testing.assert_array_equal(got["value"], scoring.read_results(csv)["value"])
         assert got["states"][0] == scoring.read_results(csv)["states"][0]
-    r = _cli("plot", out, csv, "--labels", "h5", "csv", "--out", tmp_path / "fig.png")
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main("plot", out, csv, "--labels", "h5", "csv", "--out", tmp_path / "fig.png")
+    assert rc == 0, err
     assert (tmp_path / "fig.png").stat().st_size > 10_000
 
 
@@ -265,7 +268,8 @@ def test_known_hand_database_of_joint_angles_and_contacts(tmp_path):
 
 
 def _run_main(*args):
-    """``jaxgrasp ARGS`` in this process (for the errors raised before any computation)."""
+    """``jaxgrasp ARGS`` in this process: its exit code and stderr. The tests that need the
+    command's own process (a signal, a kill, the process settings) run it with ``_cli``."""
     import contextlib
     import io
 
@@ -305,17 +309,17 @@ def test_cli_refuses_bad_input_before_writing_anything(example, tmp_path):
 @pytest.mark.timeout(600)
 def test_cli_words_status_names_and_real_states(example, tmp_path):
     out = tmp_path / "r.h5"
-    r = _cli("score", example, "--out", out, "--method", "h2", "--resume", "--quiet")
-    assert r.returncode == 0 and "starting a fresh run" in r.stderr, r.stderr
-    summary = json.loads(r.stderr.strip().splitlines()[-1], parse_constant=_refuse)
+    rc, err = _run_main("score", example, "--out", out, "--method", "h2", "--resume", "--quiet")
+    assert rc == 0 and "starting a fresh run" in err, err
+    summary = json.loads(err.strip().splitlines()[-1], parse_constant=_refuse)
     assert summary["steady_grasps_per_s"] is None  # one chunk: no steady rate, strict JSON
     rc, err = _run_main("score", example, "--out", out, "--method", "h2")
     assert rc == 2 and "pass --resume to continue it or --overwrite" in err, err
     rc, err = _run_main("score", example, "--out", out, "--method", "pcr", "--resume")
     assert rc == 2 and "pass --overwrite" in err and "=True" not in err, err
     csv_out = tmp_path / "r.csv"
-    r = _cli("score", example, "--out", csv_out, "--method", "h2", "--quiet")
-    assert r.returncode == 0, r.stderr
+    rc, err = _run_main("score", example, "--out", csv_out, "--method", "h2", "--quiet")
+    assert rc == 0, err
     with open(csv_out, newline="") as f:
         rows = list(csv.DictReader(f))
     d = db.read(example)

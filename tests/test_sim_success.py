@@ -7,8 +7,6 @@ import csv
 import json
 import math
 import pathlib
-import subprocess
-import sys
 
 import pytest
 
@@ -17,14 +15,24 @@ pytest.importorskip("mujoco")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def _main(monkeypatch):
+    """benchmarks/sim_success.py's main, run in this process: its runs share compiled
+    programs (the --stored run below reuses those of the first). Its process pool spawns
+    workers that import the script by name, so the benchmarks folder stays on sys.path."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")  # main's setting, undone after the test
+    return importlib.import_module("sim_success").main
+
+
 @pytest.mark.timeout(600)
-def test_quick_run_writes_finite_scores_and_labels(tmp_path):
+def test_quick_run_writes_finite_scores_and_labels(tmp_path, monkeypatch, capsys):
+    main = _main(monkeypatch)
     # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when a simulation warns;
     # --no-meshes: the test extras do not install robosuite's object meshes
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
-                        "--no-meshes", "--out", str(tmp_path), "--bootstrap", "50"],
-                       capture_output=True, text=True, timeout=540, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-3000:]
+    monkeypatch.chdir(tmp_path)
+    main(["--quick", "--no-meshes", "--out", str(tmp_path), "--bootstrap", "50"])
     for name in ("sim_success.md", "sim_success.csv", "sim_success.png",
                  "sim_success_grasps.json"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -65,12 +73,10 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path):
             assert float(row[f"{m}_6push"]) <= float(row[m]) * (1 + 1e-9) + 1e-12
     # the stored grasps read back (grasps_from_qpos) score to the same numbers
     again = tmp_path / "again"
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"), "--quick",
-                        "--stored", str(tmp_path / "sim_success_grasps.json"), "--out",
-                        str(again), "--bootstrap", "50"],
-                       capture_output=True, text=True, timeout=540, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-3000:]
+    main(["--quick", "--stored", str(tmp_path / "sim_success_grasps.json"), "--out", str(again),
+          "--bootstrap", "50"])
     assert (again / "sim_success.csv").read_text() == (tmp_path / "sim_success.csv").read_text()
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sim_success.py"),
-                        "--relabel"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert r.returncode == 2 and "--relabel" in r.stderr
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:
+        main(["--relabel"])
+    assert refused.value.code == 2 and "--relabel" in capsys.readouterr().err
