@@ -92,6 +92,10 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
+RELEASE_AT_MAPS = 25_000
+RELEASE_AT_RSS_GB = 4
+
+
 def _must_release() -> bool:
     """Whether this process is near a limit: Linux's 65,530 memory maps per process (each
     compiled program maps a few hundred, jaxgrasp._setup), or a share of the memory that
@@ -104,10 +108,6 @@ def _must_release() -> bool:
     except (OSError, StopIteration, ValueError):
         return True
     return maps >= RELEASE_AT_MAPS or rss_kb >= RELEASE_AT_RSS_GB * 2**20
-
-
-RELEASE_AT_MAPS = 25_000
-RELEASE_AT_RSS_GB = 4
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -186,8 +186,8 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
     killed = scoring.read_results(out)  # still readable: the committed chunks
     n_killed = len(killed["index"])
     assert 3 * 8 <= n_killed < 3000 and np.all(np.isfinite(killed["value"]))
-    # the resume, the other formats and the plot in this process (the command's main, as
-    # the killed run in its own process above): they reuse each other's compiled programs
+    # the resume, the other formats and the plot run the command's main in this process, so
+    # they share compiled programs; only the killed run needs a process of its own
     rc, err = _run_main("score", big, "--out", out, "--method", "pcr", "--chunk", 8, "--resume",
                         "--quiet")
     assert rc == 0, err
