@@ -166,6 +166,15 @@ def _chunked(grasp, params, states, convention, chunk):
     return unsplit(out, n)
 
 
+def batched_options(n: int, chunk: int, n_dev: int) -> dict:
+    """The static arguments of :func:`quality_batched` for ``n`` grasps that build the
+    program ``chunk`` and ``n_dev`` build: at most one device per grasp and at most one
+    device's share of grasps per chunk. Equal programs then have one key, and that of a
+    single grasp (one device) can be a stored one (``_cache.stored_program``)."""
+    n_dev = max(1, min(n_dev, n))
+    return {"chunk": max(1, min(chunk, -(-n // n_dev))), "n_dev": n_dev}
+
+
 @functools.partial(jax.jit, static_argnames=("chunk", "n_dev"))
 def quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     """One configuration per grasp for a batch of grasps, split over ``n_dev`` devices."""

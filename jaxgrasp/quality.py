@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxgrasp._cache import stored_program
 from jaxgrasp._checks import check_chunk, check_h, check_states, checked_params, n_devices
-from jaxgrasp._configuration import basis_one, quality_batched
+from jaxgrasp._configuration import basis_one, batched_options, quality_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
 from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
@@ -64,9 +64,10 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     params = checked_params(grasp, params, convention)
     chunk = check_chunk(chunk)
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    options = batched_options(flat.points.shape[0], chunk, n_devices(devices))
     return unflatten(stored_program(quality_batched, (flat, fparams, all_attached(mask),
                                                       convention_code(convention)),
-                                     chunk=chunk, n_dev=n_devices(devices)), batch)
+                                     **options), batch)
 
 
 def pgr(
@@ -159,7 +160,7 @@ def pgr(
             free = jnp.ones((n, nc), bool)
         else:
             pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask), code),
-                                     chunk=1024, n_dev=n_dev)
+                                     **batched_options(n, 1024, n_dev))
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
                                                  float(eta_deg)))
@@ -168,7 +169,7 @@ def pgr(
                                prune=bool(prune), n_dev=n_dev)
     # the best configurations re-solved differentiably: the PCR's program (chunk and all)
     res = stored_program(quality_batched, (flat, fparams, _uncommitted(found.states), code),
-                         chunk=1024, n_dev=n_dev)
+                         **batched_options(n, 1024, n_dev))
     return unflatten(searched_result(res, found), batch)
 
 
@@ -269,8 +270,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
     n = flat.points.shape[0]
     states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
-    res = quality_batched(flat, fparams, states, convention_code(convention), chunk,
-                          n_devices(devices))
+    res = stored_program(quality_batched, (flat, fparams, states, convention_code(convention)),
+                         **batched_options(n, chunk, n_devices(devices)))
     return unflatten(res, batch)
 
 

@@ -147,16 +147,23 @@ def test_convergence_certificate(ref_grasps):
 
 
 def test_no_recompile(ref_grasps):
-    """New values of the grasp and of the params reuse the compiled PCR program."""
+    """New values of the grasp and of the params, another chunk or device count for one
+    grasp (one grasp is one chunk on one device) and one configuration of the same grasp
+    reuse the compiled PCR program."""
     from jaxgrasp._cache import count_compilations, release_stored_programs
 
     g = ref_grasps[3]
     moved = g.replace(points=g.points + 1.0)
-    jaxgrasp.pcr(g)
+    first = jaxgrasp.pcr(g)
     with count_compilations() as seen:
         jaxgrasp.pcr(moved)
         jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.5))
+        again = jaxgrasp.pcr(g, chunk=7, devices=1)
     assert seen.programs == 0, seen.names
+    with count_compilations() as seen:  # (its states go through a few small eager programs)
+        one = jaxgrasp.configuration_quality(g, [1] * g.nc, devices=2)
+    assert "jit(quality_batched)" not in seen.names, seen.names
+    assert float(again.value) == float(one.value) == float(first.value)
     release_stored_programs()
     with count_compilations() as seen:  # the counter does see a new program
         jaxgrasp.pcr(g.broadcast(3))
