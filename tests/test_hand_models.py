@@ -89,6 +89,22 @@ def test_mixed_chain_jacobian_matches_finite_differences():
     np.testing.assert_allclose(J[3:6, 3], axis_world, atol=1e-12)
 
 
+def test_grasp_kinematics_equal_the_eager_chain():
+    """hand.grasp computes its points and J in one compiled program: to the last bit the
+    eager contact_points / contact_jacobian, for link, link-point and palm contacts, a wrist
+    and prismatic joints, and on the paradigmatic hand's 15 reference contacts."""
+    mixed = _mixed_hand()
+    q = np.array([0.2, -0.3, 0.5, 1.5, -0.4, 0.9, 3.0])
+    par = hands.paradigmatic()
+    cases = [(mixed, [(1, 3, 0.7), ("one", 2, [1.0, 2.0, 0.5]), (2, 2, 1),
+                      ("palm", [3.0, 1.0, 0.0])], q),
+             (par, hands.reference_contacts(15), par.q0)]
+    for hand, contacts, qq in cases:
+        g = hand.grasp(contacts, qq, synergies=1)
+        assert np.array_equal(g.points, hand.contact_points(qq, contacts))
+        assert np.array_equal(g.J, hand.contact_jacobian(qq, contacts))
+
+
 def test_joint_limits_are_checked_and_named():
     hand = _mixed_hand()
     q = np.array(hand.q0)

@@ -24,12 +24,14 @@ hand through ``jax.grad``) and in the contact position t on the link.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp._cache import stored_program
 from jaxgrasp._grasp import Grasp, make_grasp
 from jaxgrasp._setup import require_float64
 from jaxgrasp.objects import centroid, centroid_normals
@@ -508,8 +510,13 @@ class Hand:
         if not isinstance(q, jax.core.Tracer):
             self.check_limits(q)
         S = self.synergies_from(synergies)
-        points = self.contact_points(q, contacts)
-        J = self.contact_jacobian(q, contacts)
+        layout, locations = [], []
+        for c in (self.parse_contact(c) for c in contacts):  # errors before any tracing
+            layout.append("palm" if c[0] == "palm" else c[:2])
+            x = c[-1]
+            locations.append(x if isinstance(x, jax.Array) else np.asarray(x, np.float64))
+        points, J = stored_program(_contact_kinematics, (self, q, tuple(locations)),
+                                   layout=tuple(layout))
         if obj is not None:
             center = obj.center if center is None else center
             normals = obj.inward_normals(points) if normals is None else normals
@@ -527,3 +534,16 @@ class Hand:
 jax.tree_util.register_dataclass(
     Hand, data_fields=["fingers", "wrist", "synergies", "q0", "Kq"],
     meta_fields=["name", "driven_joints"])
+
+
+@functools.partial(jax.jit, static_argnames="layout")
+def _contact_kinematics(hand: Hand, q, locations: tuple, layout: tuple):
+    """:meth:`Hand.contact_points` and :meth:`Hand.contact_jacobian` of the contacts
+    ``layout[i]`` (``"palm"`` or ``(finger, link)``) at ``locations[i]`` (t or a point), as
+    one program per hand structure and layout (stored whole where the compilation cache is
+    on, so that a later process does not trace it). Eager, the two are a few hundred small
+    programs per new layout and a few tenths of a second per call; compiled, they are the
+    same operations, so the same values to the last bit (tests/test_hand_models.py)."""
+    contacts = [("palm", x) if where == "palm" else (*where, x)
+                for where, x in zip(layout, locations)]
+    return hand.contact_points(q, contacts), hand.contact_jacobian(q, contacts)
