@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxgrasp._batching import blocked_map, split, take, unsplit
+from jaxgrasp._cache import stored_program
 from jaxgrasp._forces import maps_back, maps_front
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, minimize_batch
@@ -166,15 +167,6 @@ def _chunked(grasp, params, states, convention, chunk):
     return unsplit(out, n)
 
 
-def batched_options(n: int, chunk: int, n_dev: int) -> dict:
-    """The static arguments of :func:`quality_batched` for ``n`` grasps that build the
-    program ``chunk`` and ``n_dev`` build: at most one device per grasp and at most one
-    device's share of grasps per chunk. Equal programs then have one key, and that of a
-    single grasp (one device) can be a stored one (``_cache.stored_program``)."""
-    n_dev = max(1, min(n_dev, n))
-    return {"chunk": max(1, min(chunk, -(-n // n_dev))), "n_dev": n_dev}
-
-
 @functools.partial(jax.jit, static_argnames=("chunk", "n_dev"))
 def quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     """One configuration per grasp for a batch of grasps, split over ``n_dev`` devices."""
@@ -186,6 +178,17 @@ def quality_batched(grasp, params, states, convention, chunk, n_dev=1):
     sharded = per_device(lambda g, p, st, conv: _chunked(g, p, st, conv, min(chunk, per)),
                          n_dev, (True, True, True, False))
     return unsplit(sharded(*split((grasp, params, states), per), convention), n)
+
+
+def run_batched(grasp, params, states, convention, chunk: int, n_dev: int):
+    """:func:`quality_batched` through the stored programs (``_cache.stored_program``),
+    keyed by the chunk and device count that build its program for this batch: at most one
+    device per grasp and at most one device's share of grasps per chunk. Equal programs then
+    have one key, and a single grasp's (one device) can be a stored one."""
+    n = grasp.points.shape[0]
+    n_dev = max(1, min(n_dev, n))
+    return stored_program(quality_batched, (grasp, params, states, convention),
+                          chunk=max(1, min(chunk, -(-n // n_dev))), n_dev=n_dev)
 
 
 @functools.partial(jax.jit, static_argnames=("rank_rtol",))

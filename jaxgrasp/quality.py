@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxgrasp._cache import stored_program
 from jaxgrasp._checks import check_chunk, check_h, check_states, checked_params, n_devices
-from jaxgrasp._configuration import basis_one, batched_options, quality_batched
+from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
 from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
@@ -64,10 +64,8 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     params = checked_params(grasp, params, convention)
     chunk = check_chunk(chunk)
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
-    options = batched_options(flat.points.shape[0], chunk, n_devices(devices))
-    return unflatten(stored_program(quality_batched, (flat, fparams, all_attached(mask),
-                                                      convention_code(convention)),
-                                     **options), batch)
+    return unflatten(run_batched(flat, fparams, all_attached(mask), convention_code(convention),
+                                 chunk, n_devices(devices)), batch)
 
 
 def pgr(
@@ -159,8 +157,7 @@ def pgr(
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            pcr_res = stored_program(quality_batched, (flat, fparams, all_attached(mask), code),
-                                     **batched_options(n, 1024, n_dev))
+            pcr_res = run_batched(flat, fparams, all_attached(mask), code, 1024, n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
                                                  float(eta_deg)))
@@ -168,8 +165,7 @@ def pgr(
                                chunk=min(chunk, 3**nc),
                                prune=bool(prune), n_dev=n_dev)
     # the best configurations re-solved differentiably: the PCR's program (chunk and all)
-    res = stored_program(quality_batched, (flat, fparams, _uncommitted(found.states), code),
-                         **batched_options(n, 1024, n_dev))
+    res = run_batched(flat, fparams, _uncommitted(found.states), code, 1024, n_dev)
     return unflatten(searched_result(res, found), batch)
 
 
@@ -270,8 +266,8 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
     n = flat.points.shape[0]
     states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
-    res = stored_program(quality_batched, (flat, fparams, states, convention_code(convention)),
-                         **batched_options(n, chunk, n_devices(devices)))
+    res = run_batched(flat, fparams, states, convention_code(convention), chunk,
+                      n_devices(devices))
     return unflatten(res, batch)
 
 
