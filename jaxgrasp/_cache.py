@@ -233,13 +233,15 @@ def stored_program(fn, args: tuple, **static):
     through a stored program when :func:`enable_compilation_cache` is on.
 
     A program is stored the first time it is compiled (then JAX's cache has it too) and
-    read back by later processes without tracing, lowering or compiling. Calls under a JAX
-    transformation (traced arguments), with inputs placed on another device, with more
-    than one device (``n_dev``), or with the cache off go through ``fn`` as usual; so does
-    any program that cannot be serialized.
+    read back by later processes without tracing, lowering or compiling. A program that
+    runs on ``n_dev`` devices (its static argument, default 1) is loaded onto the first
+    ``n_dev`` local devices; the key covers the process's device count. Calls under a JAX
+    transformation (traced arguments), with inputs placed on another device than the
+    first, or with the cache off go through ``fn`` as usual; so does any program that
+    cannot be serialized.
     """
     folder = _program_dir
-    if folder is None or static.get("n_dev", 1) != 1:
+    if folder is None:
         return fn(*args, **static)
     name = _program_key(fn, args, static)
     if name is None:
@@ -248,7 +250,8 @@ def stored_program(fn, args: tuple, **static):
     if compiled is not None:
         _loaded.move_to_end(name)
     else:
-        compiled = _read_program(folder / name, f"jit({fn.__name__})")
+        compiled = _read_program(folder / name, f"jit({fn.__name__})",
+                                 int(static.get("n_dev", 1)))
         if compiled is None:
             with count_compilations() as seen:
                 compiled = fn.trace(*args, **static).lower().compile()
@@ -260,10 +263,16 @@ def stored_program(fn, args: tuple, **static):
         _loaded[name] = compiled
         while len(_loaded) > MAX_LOADED:
             _loaded.popitem(last=False)
+    if static.get("n_dev", 1) != 1:
+        import jax
+
+        # a program on several devices takes its inputs replicated over them (a direct call
+        # of ``fn`` copies them there itself; a compiled one only checks)
+        args = jax.device_put(args, compiled.input_shardings[0])
     return compiled(*args)
 
 
-def _read_program(path: pathlib.Path, fun_name: str = ""):
+def _read_program(path: pathlib.Path, fun_name: str = "", n_dev: int = 1):
     import jax
     import jax.monitoring as monitoring
     from jax.experimental import serialize_executable
@@ -272,7 +281,7 @@ def _read_program(path: pathlib.Path, fun_name: str = ""):
         with open(path, "rb") as f:
             payload, in_tree, out_tree = pickle.load(f)
         compiled = serialize_executable.deserialize_and_load(
-            payload, in_tree, out_tree, execution_devices=jax.local_devices()[:1])
+            payload, in_tree, out_tree, execution_devices=jax.local_devices()[:n_dev])
     except FileNotFoundError:
         return None
     except Exception:  # noqa: BLE001 - a damaged or foreign file: dropped, compiled anew

@@ -58,21 +58,29 @@ def test_disabled_cache_changes_no_setting(monkeypatch):
 _SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np
+    import jax.monitoring
     import jaxgrasp
     from jaxgrasp._cache import count_compilations
 
-    jaxgrasp.setup()
+    jaxgrasp.setup(cpu_devices=2)
     folder = jaxgrasp.enable_compilation_cache()
+    traced = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda e, d, **kw: traced.append(str(kw.get("fun_name")))
+        if e.endswith("jaxpr_trace_duration") else None)
     with count_compilations() as seen:
         rng = np.random.default_rng(0)
-        points = rng.normal(size=(3, 3))
-        normals = -points / np.linalg.norm(points, axis=1, keepdims=True)
-        grasp = jaxgrasp.make_grasp(points, normals, rng.normal(size=(9, 6)),
-                                    rng.normal(size=(6, 2)))
-        value = float(jaxgrasp.pcr(grasp, devices=1).value)
+        points = rng.normal(size=(2, 3, 3))
+        normals = -points / np.linalg.norm(points, axis=2, keepdims=True)
+        grasp = jaxgrasp.make_grasp(points, normals, rng.normal(size=(2, 9, 6)),
+                                    rng.normal(size=(2, 6, 2)))
+        # a PCR on one device and a batch's on two: two programs
+        value = float(jaxgrasp.pcr(grasp, devices=1).value[0])
+        value2 = jaxgrasp.pcr(grasp, devices=2).value.tolist()
     stored = {p.name: p.stat().st_size for p in (folder / "programs").iterdir()}
-    print(json.dumps(dict(folder=str(folder), value=value, programs=seen.programs,
-                          loaded=seen.loaded, compiled=seen.compiled, stored=stored)))
+    print(json.dumps(dict(folder=str(folder), value=value, value2=value2,
+                          programs=seen.programs, loaded=seen.loaded, compiled=seen.compiled,
+                          stored=stored, traced=traced)))
 """)
 
 
@@ -95,22 +103,29 @@ def test_second_process_compiles_nothing(tmp_path):
     assert first["compiled"] > 0 and first["loaded"] == 0
     written = _files(first["folder"])
     assert len(written) >= first["compiled"]  # every program was written, small ones too
+    # one device or two: the same PCR (to the last bits: the programs differ)
+    assert abs(first["value2"][0] - first["value"]) <= 1e-12 * abs(first["value"])
+    assert "quality_batched" in first["traced"]
     second = _run(env)
-    assert second["value"] == first["value"]
+    assert (second["value"], second["value2"]) == (first["value"], first["value2"])
     assert second["programs"] > 0 and second["compiled"] == 0, second
     assert second["loaded"] == second["programs"]
     assert _files(second["folder"]) == written
-    # the PCR's program is stored whole (read back without tracing or compiling)
-    [name] = first["stored"]
-    assert name.startswith("quality_batched-") and second["stored"] == first["stored"]
+    # the PCR's programs, on one device and on two, are stored whole: read back without
+    # tracing (or lowering, or compiling)
+    names = sorted(first["stored"])
+    assert len(names) == 2 and all(n.startswith("quality_batched-") for n in names)
+    assert second["stored"] == first["stored"]
+    assert "quality_batched" not in second["traced"], second["traced"]
 
     # a damaged stored program is dropped; the next process compiles it from JAX's cache
     # and does not store that copy (a program read from JAX's cache serializes incomplete)
-    path = pathlib.Path(first["folder"]) / "programs" / name
-    path.write_bytes(b"not a program")
+    for name in names:
+        (pathlib.Path(first["folder"]) / "programs" / name).write_bytes(b"not a program")
     third = _run(env)
-    assert third["value"] == first["value"] and third["compiled"] == 0
-    assert third["stored"] == {}
+    assert (third["value"], third["value2"]) == (first["value"], first["value2"])
+    assert third["compiled"] == 0 and third["stored"] == {}
+    assert "quality_batched" in third["traced"]
     fourth = _run(env)
     assert fourth["value"] == first["value"] and fourth["compiled"] == 0
 
