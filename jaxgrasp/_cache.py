@@ -20,8 +20,8 @@ the compiled executables (``jax.experimental.serialize_executable``), in the sub
 ``programs`` of the same folder (:func:`stored_program`). Their key covers what the
 executable depends on: the function, its static arguments, the shapes, dtypes and pytree
 structure of its inputs, the jaxgrasp source files themselves (a changed file never reuses
-an old program), the jax configuration that changes programs, ``XLA_FLAGS``, the device and
-the host's CPU.
+an old program), the jax configuration that changes programs, ``XLA_FLAGS``, the devices
+(their kind and count) and the host's CPU.
 
 The cache is trusted code: whoever can write to the folder can make this process run
 anything. The folders are created private to the user (mode 0700).
@@ -117,9 +117,9 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
 
     Points JAX's persistent compilation cache (``jax_compilation_cache_dir``) at a folder
     keyed by the jaxgrasp, jax and jaxlib versions (see :func:`cache_directory`) and caches
-    every program whatever its compile time and size. The measures' programs on one device
-    are also stored whole in its subfolder ``programs`` (:func:`stored_program`), so that a
-    later process does not even trace them. Call it once, early, before the first
+    every program whatever its compile time and size. The measures' programs (on one device
+    or several) are also stored whole in its subfolder ``programs`` (:func:`stored_program`),
+    so that a later process does not even trace them. Call it once, early, before the first
     computation; a later call with another folder moves the cache there. Process-wide: it
     changes ``jax.config`` for every JAX program of this process.
 
