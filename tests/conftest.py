@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import jaxgrasp
-import jax
+from jaxgrasp import paper
 
 # one compilation cache for the test run, never the user's: this process, the other workers
 # of a parallel run (pytest-xdist names the run) and the `jaxgrasp` subprocesses share it, so
@@ -118,10 +118,8 @@ def _release_compiled_programs():
     modules reuse the programs in memory instead of tracing and loading them again."""
     yield
     if _must_release():
-        jax.clear_caches()
-        import gc
-
-        gc.collect()
+        # JAX's programs and the stored programs this process loaded (jaxgrasp._cache)
+        paper.release_programs()
 
 
 @pytest.fixture
