@@ -243,6 +243,7 @@ def stored_program(fn, args: tuple, **static):
     folder = _program_dir
     if folder is None:
         return fn(*args, **static)
+    n_dev = int(static.get("n_dev", 1))
     name = _program_key(fn, args, static)
     if name is None:
         return fn(*args, **static)
@@ -250,8 +251,7 @@ def stored_program(fn, args: tuple, **static):
     if compiled is not None:
         _loaded.move_to_end(name)
     else:
-        compiled = _read_program(folder / name, f"jit({fn.__name__})",
-                                 int(static.get("n_dev", 1)))
+        compiled = _read_program(folder / name, f"jit({fn.__name__})", n_dev)
         if compiled is None:
             with count_compilations() as seen:
                 compiled = fn.trace(*args, **static).lower().compile()
@@ -263,7 +263,7 @@ def stored_program(fn, args: tuple, **static):
         _loaded[name] = compiled
         while len(_loaded) > MAX_LOADED:
             _loaded.popitem(last=False)
-    if static.get("n_dev", 1) != 1:
+    if n_dev != 1:
         import jax
 
         # a program on several devices takes its inputs replicated over them (a direct call
