@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp._setup import FLOAT64_FIX
+
 #: the default friction, force limits and barrier margin (SynGrasp 2.2's): QualityParams,
 #: ``jaxgrasp score`` and the command line take them from here
 DEFAULTS = dict(mu=0.8, fmin=1.0, fmax=30.0, k=1e-3)
@@ -63,9 +65,18 @@ class QualityParams:
                     and not isinstance(v, jax.core.Tracer):
                 arr = jnp.asarray(v)
                 if arr.dtype in (jnp.float32, jnp.float16, jnp.bfloat16):
-                    raise TypeError(f"{name}: got dtype {arr.dtype}; jaxgrasp needs float64")
+                    raise TypeError(f"{name}: got dtype {arr.dtype}; {_float64_fix()}")
                 object.__setattr__(self, name, arr.astype(jnp.float64))
 
     def replace(self, **changes) -> "QualityParams":
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
+
+
+def _float64_fix() -> str:
+    """What to do about a parameter that arrived in less than float64: a plain number is
+    float32 only where float64 is off (``jaxgrasp.setup()`` not called yet), so then that
+    is the fix; otherwise the caller passed a lower-precision array."""
+    if not jax.config.jax_enable_x64:
+        return FLOAT64_FIX
+    return "jaxgrasp needs float64: pass float64 arrays or plain numbers"

@@ -9,6 +9,7 @@ import sys
 import textwrap
 
 import jax
+import numpy as np
 import pytest
 
 import jaxgrasp
@@ -51,6 +52,37 @@ def test_import_changes_nothing_and_setup_configures():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "ok"
+
+
+_PARAMS_BEFORE_SETUP = textwrap.dedent("""
+    import jax
+    import jaxgrasp
+    assert not jax.config.jax_enable_x64
+    try:
+        jaxgrasp.QualityParams(mu=0.8)
+    except TypeError as err:
+        print(err)
+    else:
+        raise AssertionError("QualityParams made float32 parameters")
+""")
+
+
+def test_params_before_setup_say_to_call_setup():
+    # a plain number is float32 only because float64 is off: the message gives that fix
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    r = subprocess.run([sys.executable, "-W", "error", "-c", _PARAMS_BEFORE_SETUP], env=env,
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    msg = r.stdout.strip()
+    assert msg.startswith("mu: got dtype float32"), msg
+    assert "call jaxgrasp.setup() once at the start of the program" in msg, msg
+
+
+def test_float32_params_after_setup_named():
+    # float64 is on here: a float32 array is the caller's, and setup() is not the fix
+    with pytest.raises(TypeError, match=r"^fmax: got dtype float32; .*pass float64") as err:
+        jaxgrasp.QualityParams(fmax=np.float32(30.0))
+    assert "setup()" not in str(err.value)
 
 
 def test_late_setup_warns():
