@@ -10,6 +10,12 @@ import numpy as np
 
 from jaxgrasp._setup import require_float64
 
+#: the unit normal of a contact that has none of its own: padded contacts
+#: (``_prepare.fill_padding``) and a contact at the centre in ``objects.centroid_normals``
+#: (any unit vector would do; one for both, so that a padded contact's normal is the same
+#: whichever of them filled it)
+PAD_NORMAL = (0.0, 0.0, 1.0)
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -277,3 +283,15 @@ def contact_frames(normals: jax.Array) -> jax.Array:
     t = t / jnp.where(tn > 0, tn, 1.0)
     o = jnp.cross(n, t)
     return jnp.stack([n, t, o], axis=-1)
+
+
+def group_by_nc(grasps) -> dict:
+    """``{nc: (indices, batched Grasp)}``: unbatched grasps grouped by contact count, in the
+    order each count first appears, each group one batch (one compiled program per nc;
+    ``jaxgrasp.stack`` and ``contact_mask`` make one batch of all of them instead)."""
+    groups: dict[int, list[int]] = {}
+    for i, g in enumerate(grasps):
+        groups.setdefault(g.nc, []).append(i)
+    return {nc: (np.array(idx), jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                                       *[grasps[i] for i in idx]))
+            for nc, idx in groups.items()}

@@ -17,14 +17,13 @@ import numpy as np
 from jaxgrasp._batching import blocked_map
 from jaxgrasp._checks import check_mask
 from jaxgrasp._forces import state_tables
-from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix
+from jaxgrasp._grasp import PAD_NORMAL, Grasp, contact_frames, grasp_matrix
 from jaxgrasp._linalg import spd_solve_many_batched
 from jaxgrasp._params import QualityParams
-from jaxgrasp._states import ATTACHED, DETACHED, selection_bases
+from jaxgrasp._states import selection_bases
+# re-exported for the modules that still import them from here (they belong to _states)
+from jaxgrasp._states import active_first, all_attached  # noqa: F401
 from jaxgrasp._validate import ENGINE_RTOL
-
-#: the normal of a padded contact (any unit vector would do)
-PAD_NORMAL = (0.0, 0.0, 1.0)
 
 
 def fill_padding(mask, points, normals, J, center, contact_stiffness=None):
@@ -84,18 +83,6 @@ def stack(grasps, nc: int | None = None) -> tuple[Grasp, jax.Array]:
                  Kz=many(lambda g: g.Kz), w=many(lambda g: g.w)), mask
 
 
-def group_by_nc(grasps) -> dict:
-    """``{nc: (indices, batched Grasp)}``: unbatched grasps grouped by contact count, in the
-    order each count first appears, each group one batch (one compiled program per nc;
-    :func:`stack` and ``contact_mask`` make one batch of all of them instead)."""
-    groups: dict[int, list[int]] = {}
-    for i, g in enumerate(grasps):
-        groups.setdefault(g.nc, []).append(i)
-    return {nc: (np.array(idx), jax.tree_util.tree_map(lambda *x: jnp.stack(x),
-                                                       *[grasps[i] for i in idx]))
-            for nc, idx in groups.items()}
-
-
 def flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
     """``(grasp, params, batch shape, mask)`` with one leading batch axis; padded contacts
     get :func:`fill_padding`'s stand-in data."""
@@ -118,11 +105,6 @@ def flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
 def unflatten(res, batch):
     """A result of :func:`flatten`'s leading axis with the batch shape restored."""
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
-
-
-def all_attached(mask):
-    """Every real contact attached, padded ones detached."""
-    return jnp.where(mask, ATTACHED, DETACHED).astype(jnp.int32)
 
 
 @jax.tree_util.register_dataclass
@@ -206,21 +188,6 @@ def with_inverse_stiffness(pre: Prepared) -> Prepared:
     Kinv = blocked_map(
         lambda Kq: spd_solve_many_batched(Kq, jnp.broadcast_to(eye, Kq.shape)), pre.Kq)
     return dataclasses.replace(pre, Kinv=Kinv)
-
-
-def active_first(states, h):
-    """(m, h) the first h contacts of each configuration (m, nc) with its non-detached
-    contacts first, both groups in index order: ``argsort(states == DETACHED, stable)[:, :h]``
-    without the sort, which costs several times more per configuration."""
-    active = states != DETACHED
-    n_act = jnp.sum(active, axis=1, keepdims=True)
-    c_act, c_det = jnp.cumsum(active, axis=1), jnp.cumsum(~active, axis=1)
-    cols = []
-    for j in range(h):
-        nth_active = jnp.argmax(active & (c_act == j + 1), axis=1)
-        nth_detached = jnp.argmax(~active & (c_det == j + 1 - n_act), axis=1)
-        cols.append(jnp.where(j < n_act[:, 0], nth_active, nth_detached))
-    return jnp.stack(cols, axis=1)
 
 
 def take_restricted(pre: Prepared, g, idx) -> Prepared:

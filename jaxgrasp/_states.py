@@ -120,3 +120,23 @@ def h1_free_contacts(lam, normals, mu, convention: str, eta_deg: float):
     if convention == "syngrasp":
         sliding = sliding | ((beta < eta_deg) & (norm > 0))
     return ~sliding
+
+
+def all_attached(mask):
+    """Every real contact attached, padded ones detached."""
+    return jnp.where(mask, ATTACHED, DETACHED).astype(jnp.int32)
+
+
+def active_first(states, h):
+    """(m, h) the first h contacts of each configuration (m, nc) with its non-detached
+    contacts first, both groups in index order: ``argsort(states == DETACHED, stable)[:, :h]``
+    without the sort, which costs several times more per configuration."""
+    active = states != DETACHED
+    n_act = jnp.sum(active, axis=1, keepdims=True)
+    c_act, c_det = jnp.cumsum(active, axis=1), jnp.cumsum(~active, axis=1)
+    cols = []
+    for j in range(h):
+        nth_active = jnp.argmax(active & (c_act == j + 1), axis=1)
+        nth_detached = jnp.argmax(~active & (c_det == j + 1 - n_act), axis=1)
+        cols.append(jnp.where(j < n_act[:, 0], nth_active, nth_detached))
+    return jnp.stack(cols, axis=1)

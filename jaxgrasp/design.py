@@ -22,11 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxgrasp._grasp import Grasp
+from jaxgrasp._grasp import Grasp, group_by_nc
 from jaxgrasp._linalg import thin_qr
 from jaxgrasp.quality import pcr, pgr, pgr_smooth
 from jaxgrasp._params import QualityParams
-from jaxgrasp._prepare import group_by_nc
 
 OBJECTIVES = ("pcr", "pgr_h2", "pgr_smooth")
 AGGREGATES = ("mean", "log_mean", "min")

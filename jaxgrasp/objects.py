@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp._prepare import PAD_NORMAL
+from jaxgrasp._grasp import PAD_NORMAL
 from jaxgrasp._setup import require_float64
 
 

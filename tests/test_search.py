@@ -153,7 +153,7 @@ def test_engine_calls_no_lapack(ref_grasps):
         str(jax.make_jaxpr(lambda: _pgr.pgr_enumerate(
             flat, fp, free, mask, paper, chunk=81, prune=True, n_dev=1))()),
         str(jax.make_jaxpr(lambda: _configuration.quality_batched(
-            flat, fp, _prepare.all_attached(mask), paper, chunk=8, n_dev=1))()),
+            flat, fp, _states.all_attached(mask), paper, chunk=8, n_dev=1))()),
     ]
     lapack = ("cholesky", "qr", "geqrf", "householder_product", "svd", "eigh", "lu",
               "triangular_solve", "schur")

@@ -9,8 +9,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from jaxgrasp._grasp import Grasp, make_grasp
-from jaxgrasp._prepare import group_by_nc
+from jaxgrasp._grasp import Grasp, group_by_nc, make_grasp
 from jaxgrasp.mujoco._presets import (
     DEFAULT_CONTACT_STIFFNESS, DEFAULT_JOINT_STIFFNESS, SimHand, dense_moment, is_position,
 )
