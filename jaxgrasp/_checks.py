@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp._grasp import Grasp
-from jaxgrasp._params import PARAM_RULES, QualityParams
+from jaxgrasp._params import QualityParams, check_param_rules
 from jaxgrasp._setup import require_float64
 from jaxgrasp._states import ATTACHED, CONVENTIONS, DETACHED, SLIDING
 
@@ -34,11 +34,40 @@ def check_param_values(params: QualityParams) -> None:
     leaves = (params.mu, params.fmin, params.fmax, params.k)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return
-    p = dict(zip(("mu", "fmin", "fmax", "k"), (np.asarray(x) for x in leaves)))
-    for name, rule, what in PARAM_RULES:
-        if not np.all(rule(p)):
-            extra = f", fmin={p['fmin']}" if name == "fmax" else ""
-            raise ValueError(f"params.{name}: expected {what}, got {p[name]}{extra}")
+    check_param_rules(dict(zip(("mu", "fmin", "fmax", "k"), leaves)), label="params.{name}")
+
+
+#: the configuration sets of :func:`jaxgrasp.pgr` (re-exported as ``quality.METHODS``)
+METHODS = ("exact", "h1", "h2")
+#: above this many contacts the exact PGR (3^nc configurations) needs ``allow_large=True``
+#: (re-exported as ``jaxgrasp.EXACT_NC_LIMIT``)
+EXACT_NC_LIMIT = 16
+
+
+def check_method(method, nc: int | None = None, *, allow_large: bool | None = False,
+                 others: tuple = ()) -> str:
+    """``method`` one of :data:`METHODS` (or of ``others``, a caller's further names), and an
+    exact search of at most :data:`EXACT_NC_LIMIT` contacts unless ``allow_large``.
+
+    Args:
+      method: the name to check. nc: the contacts of the grasp (None: not known yet, only
+        the name is checked).
+      allow_large: permit the exact search above the limit; None where the caller has no
+        such switch (its message then offers only the heuristics).
+      others: names the caller accepts besides :data:`METHODS` (``"pcr"`` for scoring).
+
+    Returns:
+      ``method``.
+    """
+    names = tuple(others) + METHODS
+    if method not in names:
+        raise ValueError(f"method: expected one of {names}, got {method!r}")
+    if method == "exact" and nc is not None and nc > EXACT_NC_LIMIT and not allow_large:
+        switch = "pass allow_large=True, or " if allow_large is not None else ""
+        raise ValueError(
+            f"method: exact with nc={nc} contacts means 3^{nc} = {3**nc:.3g} configurations; "
+            f"above nc={EXACT_NC_LIMIT} {switch}use 'h1' or 'h2'")
+    return method
 
 
 def check_chunk(chunk) -> int:

@@ -25,6 +25,46 @@ PARAM_RULES = (
 )
 
 
+def check_param_rules(values: dict, *, label: str = "{name}", index: str = "index") -> None:
+    """Refuse parameter values that break :data:`PARAM_RULES` or are not finite: the one
+    check of the measures' params, ``jaxgrasp score``'s options and a database's columns.
+
+    Args:
+      values: ``mu``, ``fmin``, ``fmax``, ``k``: scalars, or arrays that broadcast together
+        (per contact, per grasp).
+      label: how a message names a parameter, ``{name}`` standing for its name:
+        ``"params.{name}"`` (the measures), ``"{name}"`` (an option),
+        ``"db.h5: dataset '{name}'"`` (a database's column).
+      index: what one position of an array value is called (``"row"`` for a database).
+
+    Raises:
+      ValueError: ``"<label>: expected <rule>, got <value>"``, for ``fmax`` with the ``fmin``
+        it was compared with; for an array, the first bad position and how many are bad.
+
+    Example:
+      >>> check_param_rules(dict(mu=0.0, fmin=1.0, fmax=30.0, k=1e-3))
+      Traceback (most recent call last):
+      ValueError: mu: expected a friction coefficient > 0, got 0
+    """
+    p = {k: np.asarray(v, np.float64) for k, v in values.items()}
+    for name, rule, what in PARAM_RULES:
+        ok = np.asarray(rule(p) & np.isfinite(p[name]))
+        if np.all(ok):
+            continue
+        bad = np.argwhere(~ok)[0]
+        pos = tuple(int(i) for i in bad)
+        v = float(np.broadcast_to(p[name], ok.shape)[pos])
+        fmin = float(np.broadcast_to(p["fmin"], ok.shape)[pos]) if name == "fmax" else None
+        where = label.format(name=name)
+        if ok.ndim:
+            where += f", {index} {pos[0] if ok.ndim == 1 else pos}"
+        raise ValueError(
+            f"{where}: expected {what}, got {v:g}"
+            + ("" if np.isfinite(v) else " (not a finite number)")
+            + ("" if fmin is None else f" (fmin = {fmin:g})")
+            + (f" ({int(np.sum(~ok))} of {ok.size} bad)" if ok.ndim else ""))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class QualityParams:

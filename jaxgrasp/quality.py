@@ -12,7 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp._cache import stored_program
-from jaxgrasp._checks import check_chunk, check_h, check_states, checked_params, n_devices
+from jaxgrasp._checks import (
+    EXACT_NC_LIMIT, METHODS, check_chunk, check_h, check_method, check_states, checked_params,
+    n_devices,
+)
 from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
@@ -24,11 +27,6 @@ from jaxgrasp._states import DETACHED, convention_code, h1_free_contacts, h2_con
 
 __all__ = ["EXACT_NC_LIMIT", "METHODS", "SMOOTH_NC_LIMIT", "configuration_quality",
            "internal_force_basis", "pcr", "pgr", "pgr_smooth"]
-
-#: the configuration sets of :func:`pgr`
-METHODS = ("exact", "h1", "h2")
-#: above this many contacts the exact PGR (3^nc configurations) needs ``allow_large=True``
-EXACT_NC_LIMIT = 16
 
 
 def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = "paper",
@@ -129,17 +127,10 @@ def pgr(
       (31.1311, [1, 1, 3, 1])
     """
     params = checked_params(grasp, params, convention)
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     nc = grasp.nc
+    check_method(method, nc, allow_large=allow_large)  # METHODS, EXACT_NC_LIMIT: _checks
     if method == "h2":
         h = check_h(h, nc)
-    if method == "exact" and nc > EXACT_NC_LIMIT and not allow_large:
-        raise ValueError(
-            f"method='exact' with nc={nc} contacts means 3^{nc} = {3**nc:.3g} "
-            f"configurations; above nc={EXACT_NC_LIMIT} pass allow_large=True, or use "
-            "method='h1' or 'h2'"
-        )
     if not eta_deg > 0:
         raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
     chunk = check_chunk(chunk)
