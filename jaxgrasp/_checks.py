@@ -70,6 +70,13 @@ def check_method(method, nc: int | None = None, *, allow_large: bool | None = Fa
     return method
 
 
+def check_eta(eta_deg) -> float:
+    """H1's angular margin: a positive angle in degrees."""
+    if not eta_deg > 0:
+        raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
+    return float(eta_deg)
+
+
 def check_chunk(chunk) -> int:
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")

@@ -13,8 +13,8 @@ import numpy as np
 
 from jaxgrasp._cache import stored_program
 from jaxgrasp._checks import (
-    EXACT_NC_LIMIT, METHODS, check_chunk, check_h, check_method, check_states, checked_params,
-    n_devices,
+    EXACT_NC_LIMIT, METHODS, check_chunk, check_eta, check_h, check_method, check_states,
+    checked_params, n_devices,
 )
 from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
@@ -131,8 +131,7 @@ def pgr(
     check_method(method, nc, allow_large=allow_large)  # METHODS, EXACT_NC_LIMIT: _checks
     if method == "h2":
         h = check_h(h, nc)
-    if not eta_deg > 0:
-        raise ValueError(f"eta_deg: expected a positive angle in degrees, got {eta_deg!r}")
+    check_eta(eta_deg)
     chunk = check_chunk(chunk)
     n_dev = n_devices(devices)
     flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
