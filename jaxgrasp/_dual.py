@@ -25,12 +25,15 @@ from jax import lax
 
 from jaxgrasp._cost import contact_terms, contact_values
 from jaxgrasp._linalg import spd_solve
+from jaxgrasp._newton import converged
 
 #: Newton iterations of each psi_i at most; a contact that has not converged by then
 #: contributes no bound (-inf)
 MAX_ITER = 40
-#: a psi_i counts as converged when its Newton decrement is below this times |value|
-CONVERGED_RTOL = 1e-12
+#: a psi_i counts as converged when the Newton estimate of its gap, delta^2 / 2, is below
+#: this times the value's scale (:func:`jaxgrasp._newton.converged`; the same as
+#: ``delta^2 <= 1e-12 * scale``: halving is exact in binary floating point)
+CONVERGED_RTOL = 5e-13
 #: the bound is lowered by this relative margin (and by 5 decrements) so that rounding in
 #: psi_i, in the sum over contacts and in the Newton solves of the configurations never
 #: makes it exceed the optimum it bounds
@@ -74,11 +77,11 @@ def conjugate_bounds(c, normals, mu, fmin, fmax, k, h, f0=None):
 
     Damped Newton from ``f0`` (default: the point of the least terms, the normal force at
     (fmin + fmax)/2), all contacts at once; each iteration takes the first of the step
-    sizes ``1, 1/4, ..., 4^-7`` that lowers the value. A contact has converged when its
-    Newton decrement is below ``CONVERGED_RTOL`` times the value's scale
-    ``t / h + |c^T f|`` (which bounds its rounding). The bound is the value at the last
-    iterate less five decrements and ``MARGIN_RTOL`` of that scale; -inf where the solve
-    did not converge.
+    sizes ``1, 1/4, ..., 4^-7`` that lowers the value. A contact has converged when half
+    its Newton decrement ``delta^2`` is below ``CONVERGED_RTOL`` times the value's scale
+    ``t / h + |c^T f|`` (which bounds its rounding; :func:`jaxgrasp._newton.converged`).
+    The bound is the value at the last iterate less five decrements ``delta^2`` and
+    ``MARGIN_RTOL`` of that scale; -inf where the solve did not converge.
 
     Args:
       c: (m, 3) linear terms (``G_i^T nu``). normals: (m, 3). mu, fmin, fmax, k: (m,).
@@ -99,7 +102,7 @@ def conjugate_bounds(c, normals, mu, fmin, fmax, k, h, f0=None):
         return d, -jnp.sum(g * d, -1), v / h + cf, v / h + jnp.abs(cf)
 
     def running(dec, size):
-        return ~(dec <= CONVERGED_RTOL * size)
+        return ~converged(0.5 * dec, size, CONVERGED_RTOL)
 
     def cond(s):
         it, _, _, dec, _, size = s

@@ -7,9 +7,11 @@ the lowest V (all trial values are evaluated at once: branch-free under vmap; se
 :func:`run`). V is convex and C2 in y (Pozzi et al. 2017),
 so the iteration converges to the global minimum.
 
-Convergence criterion: the Newton decrement ``delta^2 = -g^T dy`` estimates twice the gap
-``V(y) - V*`` near the optimum; a problem is CONVERGED when ``delta^2 / 2 <= newton_rtol * V``
-(relative: V spans 1e-2 ... 1e12).
+Convergence criterion (:func:`converged`, also the dual bound's, :mod:`jaxgrasp._dual`): the
+Newton decrement ``delta^2 = -g^T dy`` estimates twice the gap ``V(y) - V*`` near the optimum;
+a problem is CONVERGED when ``delta^2 / 2 <= newton_rtol * V`` (relative: V spans
+1e-2 ... 1e12). The gap is that of the problem as given (its f0 and E); how far the optimum
+of a computed E can lie from that of the exact one is docs/model.md's (Convergence).
 
 Derivatives (:func:`minimize`, :func:`minimize_batch` are ``custom_jvp``): the iterations are
 never differentiated. At the optimum ``grad_y V(y*, p) = 0``, so by the implicit function
@@ -43,6 +45,24 @@ _ARMIJO = 1e-4
 _MIN_SCALE = 1e-18  # below this trial scale the line search has stalled
 _START_SCALES = np.array([1.0, 0.0, 0.25, 0.5, 2.0, 4.0, 0.0625])
 _AXIS_SCALES = np.array([1.0, 0.5, 0.75, 1.5, 2.0, 0.25, 4.0, 0.125])
+
+
+def converged(gap, scale, rtol):
+    """Whether a Newton iteration has converged: the Newton estimate of its optimality gap,
+    ``gap = delta^2 / 2`` (``delta^2 = g^T H^-1 g``), is at most ``rtol`` times ``scale``
+    (the size of the value, >= 0). False where either is NaN.
+
+    The one stopping rule of every Newton iteration: the configurations' (:func:`run`,
+    :func:`minimize_batch`, the searches' pooled solves) and the dual bound's
+    (:func:`jaxgrasp._dual.conjugate_bounds`).
+    """
+    return gap <= rtol * scale
+
+
+def _stopped(state, max_steps):
+    """Whether the iteration of ``state`` (a ``_State``) ends here: it has a final status or
+    has taken ``max_steps`` steps."""
+    return (state.status != _RUNNING) | (state.step >= max_steps)
 
 
 @jax.tree_util.register_dataclass
@@ -83,7 +103,7 @@ def _iteration(pb: Problem, rtol):
 
     def status_of(V, g, dec2):
         finite = jnp.isfinite(V) & jnp.all(jnp.isfinite(g)) & jnp.isfinite(dec2)
-        done = 0.5 * dec2 <= rtol * jnp.abs(V)
+        done = converged(0.5 * dec2, jnp.abs(V), rtol)
         st = jnp.where(~finite, Status.NONFINITE, jnp.where(done, Status.CONVERGED, _RUNNING))
         return st.astype(jnp.int32)
 
@@ -157,10 +177,7 @@ def run(pb: Problem, state: _State, rtol, max_steps) -> _State:
     """
     step = _stepper(pb, rtol)
 
-    def cond(st: _State):
-        return (st.status == _RUNNING) & (st.step < max_steps)
-
-    return lax.while_loop(cond, step, state)
+    return lax.while_loop(lambda st: ~_stopped(st, max_steps), step, state)
 
 
 def finish(state: _State) -> NewtonResult:
@@ -232,11 +249,7 @@ def _minimize_batch(pb: Problem, rtol, max_steps, pool, min_pool):
     if R == n:
         return finish(jax.vmap(lambda p, s: run(p, s, rtol, max_steps))(pb, states))
     step = jax.vmap(lambda p, s: _stepper(p, rtol)(s))
-
-    def stopped(st):
-        return (st.status != _RUNNING) | (st.step >= max_steps)
-
-    return finish(run_pool(pb, states, step, stopped, R, drain))
+    return finish(run_pool(pb, states, step, lambda st: _stopped(st, max_steps), R, drain))
 
 
 @_minimize_batch.defjvp
