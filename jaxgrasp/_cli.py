@@ -8,7 +8,7 @@ import sys
 import time
 
 EXIT_OK, EXIT_USAGE, EXIT_UNCONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
-COMMANDS = ("demo", "score", "merge", "example-db", "plot", "bench")
+COMMANDS = ("demo", "score", "merge", "example-db", "plot", "bench", "cache")
 
 def _demo(args) -> int:
     import concurrent.futures
@@ -245,6 +245,17 @@ def _plot(args) -> int:
     return EXIT_OK
 
 
+def _cache_command(args) -> int:
+    """``jaxgrasp cache info`` / ``jaxgrasp cache clear`` (the logic is in ``_cache``)."""
+    from jaxgrasp import _cache
+
+    if args.cache_action == "clear":
+        print(_cache.describe_cleared(_cache.clear_cache()))
+    else:
+        print(_cache.describe_info(_cache.cache_info()))
+    return EXIT_OK
+
+
 def _bench(argv) -> int:
     """``jaxgrasp bench ARGS``: benchmarks/run.py of the source tree with ARGS (its own
     ``--help``, ``--quick``, ...)."""
@@ -384,6 +395,15 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--labels", nargs="+", default=None, help="one label per results file")
     pl.set_defaults(func=_plot)
 
+    ca = sub.add_parser("cache", help="the compilation cache: what it holds, or remove it",
+                        description="info: the cache folder (JAXGRASP_CACHE_DIR), whether it "
+                                    "passes the trust check, its stored programs, JAX cache "
+                                    "entries and size against JAXGRASP_CACHE_MAX_BYTES, and "
+                                    "the version key. clear: remove the cache's versioned "
+                                    "folders (every version) and say what was removed.")
+    ca.add_argument("cache_action", choices=("info", "clear"), help="info or clear")
+    ca.set_defaults(func=_cache_command)
+
     # listed for the help only: main() hands `bench ...` to the suite before parsing
     sub.add_parser("bench", help="run the benchmark suite of a checkout (benchmarks/run.py; "
                                  "`jaxgrasp bench --help` lists its options, --quick a smoke "
@@ -429,8 +449,9 @@ def main(argv=None) -> int:
     # later runs reuse its compiled programs
     import jaxgrasp
 
-    jaxgrasp.setup(compilation_cache=True)
     try:
+        if args.command != "cache":  # `cache` reads or removes the folder, configures nothing
+            jaxgrasp.setup(compilation_cache=True)
         return args.func(args)
     except (ValueError, OSError) as err:  # bad options or files: a message, not a traceback
         print(f"jaxgrasp: error: {_cli_message(err)}", file=sys.stderr)

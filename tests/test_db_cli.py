@@ -218,7 +218,7 @@ def test_cli_end_to_end_kill_and_resume(tmp_path):
     (["score", "{db}", "--out", "{tmp}/o.txt"], "expected a .h5, .csv or .parquet"),
     (["score", "{db}", "--out", "{tmp}/o.h5", "--method", "nope"], "invalid choice"),
     (["scoer", "{db}", "--out", "{tmp}/o.h5"], "unknown command 'scoer' (expected one of "
-     "demo, score, merge, example-db, plot, bench, or demo options); did you mean 'score'?"),
+     "demo, score, merge, example-db, plot, bench, cache, or demo options); did you mean 'score'?"),
     (["nonsense"], "unknown command 'nonsense'"),
 ])
 def test_cli_errors(example, tmp_path, args, message):
