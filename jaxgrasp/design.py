@@ -118,7 +118,8 @@ def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int,
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=int(steps) + 1, desc=desc, unit="step", dynamic_ncols=True)
+        # counts the optimiser's steps (the first evaluation is of the initial design)
+        bar = tqdm(total=int(steps), desc=desc, unit="step", dynamic_ncols=True)
     t0 = time.perf_counter()
     value_and_grad = jax.jit(jax.value_and_grad(lambda d: objective_of(d)[0]))
     per_grasp = jax.jit(lambda d: objective_of(d)[1])
@@ -140,7 +141,7 @@ def _optimise(design0: dict, objective_of: Callable, optimizer, steps: int,
                 best, best_design = value, design
             if bar is not None:
                 bar.set_postfix(objective=f"{value:.6g}", best=f"{best:.6g}", refresh=False)
-                bar.update(1)
+                bar.update(min(1, len(history) - 1))
             if callback is not None:
                 callback(len(history) - 1, value)
             if len(history) > steps:
