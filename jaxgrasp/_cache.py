@@ -575,7 +575,8 @@ def _compile(fn, args, static, afresh: bool):
 def _afresh_options() -> dict:
     """Compiler options under which XLA compiles the same program as without them, with a
     key in JAX's cache that no earlier compilation has: the list of HLO passes to skip
-    gets, after those ``XLA_FLAGS`` name, a pass name that does not exist."""
+    gets, after those ``XLA_FLAGS`` name, a pass name that does not exist. (JAX stores that
+    compilation under its one-off key too; eviction removes it in time.)"""
     given = re.search(r"--xla_disable_hlo_passes=(\S*)", os.environ.get("XLA_FLAGS", ""))
     passes = [p for p in (given.group(1).split(",") if given else ()) if p]
     return {"xla_disable_hlo_passes": ",".join([*passes, f"jaxgrasp-{secrets.token_hex(8)}"])}
