@@ -11,14 +11,17 @@ import jaxgrasp
 from jaxgrasp import design, hands
 
 
+@pytest.mark.slow
 def test_synergy_design_improves_pcr_by_a_clear_margin(hand, capsys):
     grasps = [hand.grasp(hands.reference_contacts(4))]
     seen = []
     r = design.optimize_synergies(hand, grasps, 2, objective="pcr", aggregate="log_mean",
                                   optimizer=optax.adam(1e-2), steps=6,
                                   callback=lambda step, value: seen.append((step, value)))
-    # progress: a bar on stderr by default, and the callback after every evaluation
-    assert "synergies (pcr)" in capsys.readouterr().err
+    # progress: a bar on stderr by default (of the 6 steps), and the callback after every
+    # evaluation (7: the initial design and after each step)
+    err = capsys.readouterr().err
+    assert "synergies (pcr)" in err and "6/6" in err and "7/7" not in err, err
     assert seen == list(enumerate(r.history))
     S = np.asarray(r.params["S"])
     np.testing.assert_allclose(S.T @ S, np.eye(2), atol=1e-12)  # orthonormal columns
@@ -35,18 +38,22 @@ def test_synergy_design_improves_pcr_by_a_clear_margin(hand, capsys):
 
 def test_design_arguments_are_checked(hand):
     g = hand.grasp(hands.reference_contacts(3))
-    with pytest.raises(ValueError, match="objective"):
+    with pytest.raises(ValueError, match=r"^objective: expected one of \('pcr', 'pgr_h2',"
+                                         r" 'pgr_smooth'\), got 'volume'$"):
         design.optimize_synergies(hand, [g], 2, objective="volume", steps=1)
-    with pytest.raises(ValueError, match="n_synergies"):
+    with pytest.raises(ValueError, match=r"^n_synergies: expected a positive integer, got 0$"):
         design.optimize_synergies(hand, [g], 0, steps=1)
-    with pytest.raises(ValueError, match="init"):
+    with pytest.raises(ValueError, match=r"^init: expected shape \(21, 2\), got \(3, 2\)$"):
         design.optimize_synergies(hand, [g], 2, init=np.ones((3, 2)), steps=1)
-    with pytest.raises(ValueError, match="vary"):
+    with pytest.raises(ValueError, match=r"^vary: expected a non-empty subset of \('t',"
+                                         r" 'stiffness'\), got \('q',\)$"):
         design.optimize_contacts(hand, hands.reference_contacts(3), vary=("q",), steps=1)
-    with pytest.raises(ValueError, match="grasps"):
+    with pytest.raises(ValueError, match=r"^grasps: expected a Grasp or a non-empty sequence of"
+                                         r" Grasps"):
         design.optimize_synergies(hand, [], 2, steps=1)
 
 
+@pytest.mark.slow
 def test_synergy_design_notebook_runs(run_small_notebook):
     ns = run_small_notebook("synergy_design.ipynb")
     for n, r in ns["results"].items():
@@ -54,6 +61,7 @@ def test_synergy_design_notebook_runs(run_small_notebook):
     assert ns["rc"].final > ns["rc"].initial
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("objective", ["pgr_h2", "pgr_smooth"])
 def test_pgr_objectives_report_the_quality_of_their_matrices(hand, objective, capsys):
     g = hand.grasp(hands.reference_contacts(3))

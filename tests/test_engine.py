@@ -32,12 +32,19 @@ def test_internal_forces_are_internal(ref_grasps, convention):
     rng = np.random.default_rng(1)
     G = np.asarray(g.grasp_matrix())
     frames = np.asarray(g.contact_frames())
-    for _ in range(8):
+    # random configurations until 8 feasible ones are checked (an infeasible one has no
+    # basis to check), with a sliding contact among them
+    checked, sliding = 0, 0
+    for _ in range(200):
+        if checked == 8:
+            break
         states = rng.integers(1, 4, size=5)
         f0, E, rank, feasible = jaxgrasp.internal_force_basis(g, states, convention=convention)
         E = np.asarray(E)
         if not feasible:
             continue
+        checked += 1
+        sliding += int(np.any(states == 2) and rank > 0)
         np.testing.assert_allclose(E.T @ E, np.eye(rank), atol=1e-12)
         n_comp = 3 * np.sum(states == 1) + np.sum(states == 2)
         assert rank <= min(g.nz, n_comp - 6)
@@ -52,6 +59,7 @@ def test_internal_forces_are_internal(ref_grasps, convention):
                     lam[i] = f[i, 0] * (frames[i][:, 0] if convention == "paper"
                                          else np.array([0, 0, 1.0]))
             assert np.abs(G @ lam.ravel()).max() < 1e-10 * np.abs(G).max()
+    assert checked == 8 and sliding >= 1, (checked, sliding)
 
 
 @pytest.mark.parametrize("convention", ["paper", "syngrasp"])
@@ -75,6 +83,7 @@ def test_against_numpy_reference(ref_grasps, convention):
     assert n_checked >= 5
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(hand):
     rng = np.random.default_rng(4)
     grasps = []
@@ -95,6 +104,7 @@ def test_vmap_equals_loop(hand):
         assert bp.states[i].tolist() == sp.states.tolist()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("nc", [4, 5])
 def test_orderings(ref_grasps, nc):
     g = ref_grasps[nc]
@@ -109,6 +119,7 @@ def test_orderings(ref_grasps, nc):
         assert int(r.status) in (jaxgrasp.Status.CONVERGED, jaxgrasp.Status.INFEASIBLE)
 
 
+@pytest.mark.slow
 def test_monotone_in_mu(ref_grasps):
     g = ref_grasps[4]
     mus = np.array([0.3, 0.5, 0.8, 1.2, 2.0])
@@ -118,6 +129,7 @@ def test_monotone_in_mu(ref_grasps):
     assert np.all(np.diff(v) >= -1e-9 * v[1:]), v
 
 
+@pytest.mark.slow
 def test_monotone_in_synergies(hand):
     contacts = hands.reference_contacts(4)
     values = [float(jaxgrasp.pcr(hand.grasp(contacts, synergies=n)).value) for n in (1, 2, 3, 5)]
@@ -146,6 +158,7 @@ def test_convergence_certificate(ref_grasps):
     assert 0 < int(r.n_steps) <= params.max_steps
 
 
+@pytest.mark.slow
 def test_no_recompile(ref_grasps):
     """New values of the grasp and of the params, another chunk or device count for one
     grasp (one grasp is one chunk on one device) and one configuration of the same grasp

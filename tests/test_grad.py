@@ -78,6 +78,7 @@ def _check_all_families(f, g, p, rng):
                                float(five_point(along, x, d, h)), floor)
 
 
+@pytest.mark.slow
 def test_pcr_gradient_every_input_family(two_grasps):
     g, p = two_grasps
 
@@ -92,6 +93,7 @@ def test_pcr_gradient_every_input_family(two_grasps):
     assert float(jnp.max(jnp.abs(gKz))) == 0.0
 
 
+@pytest.mark.slow
 def test_configuration_gradient_with_sliding_contacts(two_grasps):
     # sliding and detached contacts differentiate through their own selection bases
     g, p = two_grasps
@@ -105,6 +107,7 @@ def test_configuration_gradient_with_sliding_contacts(two_grasps):
     _check_all_families(f, g, p, np.random.default_rng(1))
 
 
+@pytest.mark.slow
 def test_gradient_through_the_hand_posture_and_contact_positions(hand):
     links = [(f, l) for f, l, _ in hands.reference_contacts(4)]
     t0 = jnp.array([t for _, _, t in hands.reference_contacts(4)])
@@ -121,6 +124,7 @@ def test_gradient_through_the_hand_posture_and_contact_positions(hand):
     assert_directional("t", float(gt @ dt), float(five_point(lambda t: f(q0, t), t0, dt, 1e-4)))
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_of_grad(two_grasps):
     g, p = two_grasps
 
@@ -164,6 +168,7 @@ def test_infeasible_configuration_has_zero_gradient(two_grasps):
         assert np.all(np.asarray(leaf) == 0.0)
 
 
+@pytest.mark.slow
 def test_pgr_gradient_is_that_of_its_best_configuration(ref_grasps):
     g = ref_grasps[5].replace(w=GRAVITY)
     p = jaxgrasp.QualityParams()
@@ -186,6 +191,7 @@ def test_pgr_gradient_is_that_of_its_best_configuration(ref_grasps):
     assert_directional("pgr points", float(jnp.sum(g_pgr[0].points * d)), float(fd))
 
 
+@pytest.mark.slow
 def test_smooth_pgr_bounds_limit_and_gradient(ref_grasps):
     g = ref_grasps[4].replace(w=GRAVITY)
     exact = jaxgrasp.pgr(g, convention="syngrasp")

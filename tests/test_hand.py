@@ -63,12 +63,17 @@ def test_contact_frames_right_handed():
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [[(0, 4, 0.5)], [(6, 4, 0.5)], [(1, 5, 0.5)], [(1, 4)]])
-def test_bad_contacts(hand, bad):
-    with pytest.raises(ValueError, match="contacts"):
+@pytest.mark.parametrize("bad,match", [
+    ([(0, 4, 0.5)], r"^contacts: finger must be an integer in 1\.\.5, got 0$"),
+    ([(6, 4, 0.5)], r"^contacts: finger must be an integer in 1\.\.5, got 6$"),
+    ([(1, 5, 0.5)], r"^contacts: link must be an integer in 1\.\.4, got 5$"),
+    ([(1, 4)], r"^contacts: each contact is \(finger, link, t\), .*got \(1, 4\)$"),
+])
+def test_bad_contacts(hand, bad, match):
+    with pytest.raises(ValueError, match=match):
         hand.grasp(bad)
 
 
 def test_bad_synergies(hand):
-    with pytest.raises(ValueError, match="synergies"):
+    with pytest.raises(ValueError, match=r"^synergies: expected an integer in \[0, 15\], got 16$"):
         hand.grasp(hands.reference_contacts(3), synergies=16)

@@ -111,15 +111,18 @@ def test_joint_limits_are_checked_and_named():
     q[3] = 2.5
     assert not bool(hand.within_limits(q))
     assert bool(hand.within_limits(hand.clip(q)))
-    with pytest.raises(ValueError, match="q: joint 3 is 2.5, outside its limits"):
+    with pytest.raises(ValueError, match=r"^q: joint 3 is 2\.5, outside its limits \[-2, 2\]$"):
         hand.grasp([(1, 3, 0.5), (2, 2, 0.5)], q=q)
-    with pytest.raises(ValueError, match="q0: joint 0 is 4"):
+    with pytest.raises(ValueError, match=r"^q0: joint 0 is 4, outside its limits \[-inf, 1\]$"):
         Hand.make([Finger.from_axes([[0, 0, 0.0]], [[0, 0, 1]], [1, 0, 0], upper=1.0)], q0=[4.0])
 
 
 @pytest.mark.parametrize("bad,match", [
-    ([(1, 1, 1.5)], "t must lie in"), ([("three", 1, 0.5)], "unknown finger"),
-    ([(1, 4, 0.5)], "link must be"), ([("palm",)], "contacts"), ([(1, 1, [1.0, 2.0])], "point"),
+    ([(1, 1, 1.5)], r"^contacts: t must lie in \[0, 1\], got 1\.5$"),
+    ([("three", 1, 0.5)], r"^contacts: unknown finger 'three', expected one of \('one', 'two'\)$"),
+    ([(1, 4, 0.5)], r"^contacts: link must be an integer in 1\.\.3, got 4$"),
+    ([("palm",)], r"^contacts: each contact is \(finger, link, t\), .*got \('palm',\)$"),
+    ([(1, 1, [1.0, 2.0])], r"^contacts: a link point: expected shape \(3,\), got \(2,\)$"),
 ])
 def test_bad_contacts(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -127,15 +130,17 @@ def test_bad_contacts(bad, match):
 
 
 def test_bad_chain_arguments():
-    with pytest.raises(ValueError, match="dh"):
+    with pytest.raises(ValueError, match=r"^dh: expected shape \(n, 4\) with n >= 1, got \(3,"
+                                         r" 3\)$"):
         Finger.from_dh(np.zeros((3, 3)))
-    with pytest.raises(ValueError, match="kind"):
+    with pytest.raises(ValueError, match=r"^kinds: joint kind must be 'revolute'/'R' or"
+                                         r" 'prismatic'/'P', got 'X'$"):
         Finger.from_dh(np.zeros((2, 4)), kinds="RX")
-    with pytest.raises(ValueError, match="axes"):
+    with pytest.raises(ValueError, match=r"^axes: every joint axis must be a non-zero vector"):
         Finger.from_axes([[0, 0, 0.0]], [[0, 0, 0.0]], [1, 0, 0])
-    with pytest.raises(ValueError, match="lower <= upper"):
+    with pytest.raises(ValueError, match=r"^limits: joint limits need lower <= upper"):
         Finger.from_dh(np.zeros((1, 4)), lower=1.0, upper=0.0)
-    with pytest.raises(ValueError, match="synergies"):
+    with pytest.raises(ValueError, match=r"^synergies: expected shape \(2, n\), got \(3, 1\)$"):
         Hand.make([_planar_2r()], synergies=np.ones((3, 1)))
 
 
@@ -160,11 +165,12 @@ def test_objects_inward_normals():
         p_axis = p @ np.eye(3)
         np.testing.assert_allclose(cube.inward_normals(p_axis), objects.Box(
             [0, 0, 0.0], [1.0, 2.0, 3.0]).inward_normals(p_axis), atol=1e-12)
-    with pytest.raises(ValueError, match="undefined"):
+    with pytest.raises(ValueError, match=r"^points: the surface normal is undefined at some"
+                                         r" contact"):
         s.inward_normals([[1.0, 2.0, 3.0]])
-    with pytest.raises(ValueError, match="radius"):
+    with pytest.raises(ValueError, match=r"^radius: expected positive values, got -1\.0$"):
         objects.Sphere([0, 0, 0.0], -1.0)
-    with pytest.raises(ValueError, match="convex hull"):
+    with pytest.raises(ValueError, match=r"^points: no 3-D convex hull \(flat or degenerate\)"):
         objects.ConvexPolytope.from_points(np.c_[np.random.default_rng(0).normal(size=(9, 2)),
                                                  np.zeros(9)])
 
@@ -189,6 +195,7 @@ def test_fig1_arm_geometry():
     np.testing.assert_allclose(g.S, [[1.0], [1.0], [1.0], [1.0]])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_fig1_arm_robustness_shape():
     """The paper's Fig. 2(a, b) findings on our arm: PGR >= PCR, PGR non-decreasing in the
@@ -217,6 +224,7 @@ def test_fig1_arm_robustness_shape():
     assert np.all(out[3][0][1:] > 1.0)  # three tendons: the all-attached grasp is stable
 
 
+@pytest.mark.slow
 def test_gradient_in_the_geometry_of_the_hand():
     """d PCR / d (link length) through Finger.from_dh, against central differences."""
     from jaxgrasp.hands._arm import Q_GRASP, TENDONS
@@ -240,6 +248,7 @@ def test_gradient_in_the_geometry_of_the_hand():
     assert isinstance(g_hand, Hand) and np.all(np.isfinite(g_hand.fingers[0].segments))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_fig1_arm_notebook_runs(run_small_notebook):
     ns = run_small_notebook("fig1_arm.ipynb")
@@ -259,7 +268,7 @@ def test_close_on_puts_the_contacts_on_the_surface():
     assert not c1.converged and c1.z.shape == (1,)
     np.testing.assert_allclose(c1.q, np.radians([0.0, 50.0, 50.0, 50.0]) + float(c1.z[0]),
                                atol=1e-12)
-    with pytest.raises(ValueError, match="q_start"):
+    with pytest.raises(ValueError, match=r"^q_start: joint 0 is 4, outside its limits"):
         hands.close_on(arm, ball, contacts, q_start=np.full(4, 4.0))
 
 
@@ -273,5 +282,6 @@ def test_convex_object_from_a_mesh(tmp_path):
     for poly in (objects.ConvexPolytope.from_mesh(mesh), objects.ConvexPolytope.from_mesh(path)):
         np.testing.assert_allclose(poly.inward_normals(pts), box.inward_normals(pts), atol=1e-12)
         np.testing.assert_allclose(poly.distance(pts), 0.0, atol=1e-12)
-    with pytest.raises(ValueError, match="mesh"):
+    with pytest.raises(ValueError, match=r"^mesh: expected a trimesh mesh or a file path, got"
+                                         r" <class 'int'>$"):
         objects.ConvexPolytope.from_mesh(42)

@@ -161,6 +161,7 @@ def test_bad_arguments(octa):
         measures.sigma_min_G(np.zeros(3))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_large_batch_does_not_hang(hand):
     # 4096 grasps through the SVD-based measures (the batch size where jaxlib 0.10.2 was

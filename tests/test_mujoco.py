@@ -192,6 +192,7 @@ def test_batch_flags_failures(ability):
         assert batch.batch_shape == (len(i),) and batch.nc == nc
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_shadow_hand_power_grasp():
     shadow = jgm.load_hand("shadow")
@@ -209,6 +210,7 @@ def test_shadow_hand_power_grasp():
     assert np.all(depth > 0.02)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_stored_grasp_replays_to_the_simulated_grasp(ability, ability_grasp):
     grasp, info, _ = ability_grasp
@@ -237,6 +239,7 @@ def test_a_stored_grasp_replays_to_the_simulated_grasp(ability, ability_grasp):
         jgm.grasps_from_qpos(ability, BALL, info.object_pose[:3], info.qpos)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_hold_levels_label_by_pushing(ability, ability_grasp):
     _, info, _ = ability_grasp
@@ -260,6 +263,7 @@ def test_hold_levels_label_by_pushing(ability, ability_grasp):
         jgm.hold_levels(ability, BALL, info.object_pose, info.qpos, max_level=0.5)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_svh_closes_stably_and_weightless_closing(ability):
     # the SVH's closing controller on its light links diverged without armature (QACC
@@ -306,6 +310,7 @@ def _box_stl(path, half):
     return str(path)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_mesh_object_is_the_box_it_describes(tmp_path):
     # an STL box (file in mm, scale 1e-3) against the primitive box of the same half-sizes:

@@ -44,7 +44,9 @@ def mixed():
     return items, batch, mask
 
 
-@pytest.mark.parametrize("method", ["pcr", "exact", "h1", "h2"])
+@pytest.mark.parametrize("method", ["pcr", pytest.param("exact", marks=pytest.mark.slow),
+                                    pytest.param("h1", marks=pytest.mark.slow),
+                                    pytest.param("h2", marks=pytest.mark.slow)])
 def test_padded_batch_equals_unpadded_grasps(mixed, method):
     items, batch, mask = mixed
     params = jaxgrasp.QualityParams()
@@ -69,6 +71,7 @@ def test_padded_batch_equals_unpadded_grasps(mixed, method):
         assert np.all(np.delete(lam, slots, axis=0) == 0)
 
 
+@pytest.mark.slow
 def test_h2_with_fewer_real_contacts_than_h(mixed):
     items, batch, mask = mixed
     small = mask.copy()
@@ -79,6 +82,7 @@ def test_h2_with_fewer_real_contacts_than_h(mixed):
     assert np.all(np.asarray(res.value[1:]) > 1)  # the others are not poisoned
 
 
+@pytest.mark.slow
 def test_configuration_quality_and_gradient_ignore_padding(mixed):
     items, batch, mask = mixed
     g4, slots = items[1]
@@ -96,12 +100,15 @@ def test_configuration_quality_and_gradient_ignore_padding(mixed):
 
 def test_bad_contact_mask(mixed):
     _, batch, mask = mixed
-    with pytest.raises(TypeError, match="contact_mask"):
+    with pytest.raises(TypeError, match=r"^contact_mask: expected booleans \(True = a real"
+                                        r" contact\), got dtype int64$"):
         jaxgrasp.pcr(batch, contact_mask=mask.astype(int))
-    with pytest.raises(ValueError, match="contact_mask"):
+    with pytest.raises(ValueError, match=r"^contact_mask: expected a shape that broadcasts to \(3,"
+                                         r" 5\), got \(3, 4\)$"):
         jaxgrasp.pcr(batch, contact_mask=np.ones((3, 4), bool))
 
 
+@pytest.mark.slow
 def test_smooth_pgr_ignores_padding(mixed):
     """With contact_mask, the configurations that attach or slide a padded contact are left
     out: the smooth PGR of the padded grasp is the unpadded one's."""

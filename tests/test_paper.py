@@ -63,6 +63,7 @@ def test_sweep_figure_and_bad_arguments(rows, tmp_path):
         paper.sweep([3], synergies=[1], methods=["h3"])
 
 
+@pytest.mark.slow
 def test_paper_reproduction_notebook_runs(run_small_notebook):
     ns = run_small_notebook("paper_reproduction.ipynb")
     checks = {c["claim"]: c["holds"] for c in ns["checks"]}

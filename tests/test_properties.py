@@ -3,6 +3,8 @@ equilibrium. One contact count and one shape, so every example reuses the compil
 
 from __future__ import annotations
 
+import zlib
+
 import jax
 import numpy as np
 import pytest
@@ -15,6 +17,10 @@ import jaxgrasp  # noqa: E402
 
 NC, NQ, NZ = 4, 8, 3
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True)
+# the cases checked at least, in all 12 examples, by the properties that hold only on some
+# grasps (found: 10 unique best configurations, 24 converged PCR / PGR forces, 20 results
+# whose quality implies a margin)
+PERMUTATION_LEAST, EQUILIBRIUM_LEAST, MARGIN_LEAST = 8, 20, 16
 
 
 def _grasp(seed):
@@ -44,6 +50,27 @@ def _close(a, b):
     np.testing.assert_allclose(float(a), float(b), rtol=1e-7, atol=1e-14)
 
 
+def _every_example(check, least: int) -> None:
+    """Run ``check(seed)`` on SETTINGS' examples and require ``least`` checked cases in all.
+
+    ``check`` returns how many of its cases it could check (a property that holds only where
+    the grasp is feasible has nothing to check elsewhere), so that the test cannot pass
+    having checked nothing. The seeds are salted by the check's name: each property sees its
+    own grasps."""
+    salt = zlib.crc32(check.__name__.encode())
+    counts = []
+
+    @SETTINGS
+    @given(st.integers(0, 2**31 - 1))
+    def example(seed):
+        counts.append(check((seed + salt) % 2**31))
+
+    example()
+    assert sum(counts) >= least, (f"{check.__name__}: {sum(counts)} cases checked in "
+                                  f"{len(counts)} examples ({counts}), expected >= {least}")
+
+
+@pytest.mark.slow
 @SETTINGS
 @given(st.integers(0, 2**31 - 1))
 def test_invariant_under_a_rigid_motion(seed):
@@ -63,23 +90,27 @@ def test_invariant_under_a_rigid_motion(seed):
                                    atol=1e-7 * np.abs(np.asarray(a.lam)).max())
 
 
-@SETTINGS
-@given(st.integers(0, 2**31 - 1))
-def test_invariant_under_a_permutation_of_the_contacts(seed):
+def _permuted_contacts_give_the_same_quality(seed):
     g = _grasp(seed)
     perm = np.random.default_rng(seed + 2).permutation(NC)
     rows = (3 * perm[:, None] + np.arange(3)).ravel()
     p = g.replace(points=g.points[perm], normals=g.normals[perm], J=g.J[rows])
     a, b = jaxgrasp.pgr(g), jaxgrasp.pgr(p)
     _close(a.value, b.value)
-    if float(a.value) > 1e-6:  # ties between configurations only among the ~0 values
-        assert np.asarray(a.states)[perm].tolist() == b.states.tolist()
     _close(jaxgrasp.pcr(g).value, jaxgrasp.pcr(p).value)
+    if float(a.value) <= 1e-6:  # ties between configurations only among the ~0 values
+        return 0
+    assert np.asarray(a.states)[perm].tolist() == b.states.tolist()
+    return 1
 
 
-@SETTINGS
-@given(st.integers(0, 2**31 - 1))
-def test_orderings_and_equilibrium(seed):
+@pytest.mark.slow
+def test_invariant_under_a_permutation_of_the_contacts():
+    # the values on every example; the best configuration, permuted, where it is unique
+    _every_example(_permuted_contacts_give_the_same_quality, least=PERMUTATION_LEAST)
+
+
+def _orderings_and_equilibrium_hold(seed):
     g = _grasp(seed)
     pcr, exact = jaxgrasp.pcr(g), jaxgrasp.pgr(g)
     h1, h2 = jaxgrasp.pgr(g, method="h1"), jaxgrasp.pgr(g, method="h2")
@@ -91,10 +122,20 @@ def test_orderings_and_equilibrium(seed):
     assert v["exact"] >= v["h2"] - tol
     # the optimal forces balance the external wrench: G lam = -w
     G = np.asarray(g.grasp_matrix())
+    checked = 0
     for r in (pcr, exact):
-        if int(r.status) == jaxgrasp.Status.CONVERGED:
+        if int(r.status) == jaxgrasp.Status.CONVERGED:  # an infeasible one has no forces
             resid = G @ np.asarray(r.lam) + np.asarray(g.w)
             assert np.abs(resid).max() <= 1e-8 * max(1.0, np.abs(np.asarray(r.lam)).max() * 30)
+            checked += 1
+    return checked
+
+
+@pytest.mark.slow
+def test_orderings_and_equilibrium():
+    # the orderings on every example; the equilibrium of the PCR's and PGR's forces where
+    # they converged
+    _every_example(_orderings_and_equilibrium_hold, least=EQUILIBRIUM_LEAST)
 
 
 @SETTINGS
@@ -111,15 +152,14 @@ def test_monotone_in_mu_and_in_the_synergies(seed):
     assert float(jaxgrasp.pgr(g).value) >= float(fewer.value) * (1 - 1e-9)
 
 
-@SETTINGS
-@given(st.integers(0, 2**31 - 1))
-def test_forces_satisfy_every_constraint_by_the_margin_the_quality_implies(seed):
+def _forces_keep_the_margin(seed):
     # V = (sum of barrier terms) / n_active and each term is >= 1 / (2 sigma^2) (>= 3 / k^2
     # for a violated constraint sigma >= 0), so a quality Q = 1 / V > k^2 n_active / 3 means
     # every constraint holds, each with margin -sigma >= sqrt(Q / (2 n_active)).
     g = _grasp(seed)
     p = jaxgrasp.QualityParams()
     alpha = 1.0 / np.sqrt(1.0 + p.mu**2)
+    checked = 0
     for r in (jaxgrasp.pcr(g), jaxgrasp.pgr(g), jaxgrasp.pgr(g, method="h2")):
         if int(r.status) != jaxgrasp.Status.CONVERGED:
             continue
@@ -139,8 +179,16 @@ def test_forces_satisfy_every_constraint_by_the_margin_the_quality_implies(seed)
         tangential = np.linalg.norm(lam - fn[:, None] * np.asarray(g.normals), axis=1)
         assert np.all(tangential[att] < p.mu * fn[att])
         assert np.all(lam[~active] == 0)
+        checked += 1
+    return checked
 
 
+def test_forces_satisfy_every_constraint_by_the_margin_the_quality_implies():
+    # only a converged result whose quality implies the margin has one to check
+    _every_example(_forces_keep_the_margin, least=MARGIN_LEAST)
+
+
+@pytest.mark.slow
 def test_independent_of_batch_size_and_chunking():
     # distinct grasps with an infeasible one (collinear contacts) among them: batched in
     # one call, with other chunk sizes, and alone, the same values, states and statuses

@@ -97,9 +97,12 @@ def _same(printed, promised):
 
 
 def _check_promises(code, output, where):
+    """How many promises the block makes; each is found in ``output`` in order, or the test
+    fails."""
     lines = output.splitlines()
-    at = 0
+    at, promised = 0, 0
     for m in filter(None, map(PROMISE.match, code.splitlines())):
+        promised += 1
         want = _tokens(m.group(1))
         for i in range(at, len(lines)):
             got = _tokens(lines[i])
@@ -109,6 +112,7 @@ def _check_promises(code, output, where):
         else:
             pytest.fail(f"{where}: no output line after line {at} prints {m.group(1).strip()!r}"
                         f"\noutput:\n{output}")
+    return promised
 
 
 def _python(code, timeout):
@@ -122,7 +126,7 @@ def _python(code, timeout):
 def test_parser():
     assert len(BLOCKS) >= 5
     code = "print(a)  # 48.1207 [2, 1, 2, 1]\nprint(b)  # 5.35e-11: text\nx = 1  # 3"
-    _check_promises(code, "48.12071354 [2, 1, 2, 1]\n5.3459e-11\n", "ok")
+    assert _check_promises(code, "48.12071354 [2, 1, 2, 1]\n5.3459e-11\n", "ok") == 2
     for bad in ("48.1212 [2, 1, 2, 1]\n5.3459e-11", "48.1207 [2, 1, 2, 3]\n5.3459e-11",
                 "48.1207 [2, 1, 2, 1]\n5.36e-11", "5.3459e-11\n48.1207 [2, 1, 2, 1]"):
         with pytest.raises(pytest.fail.Exception):
@@ -133,6 +137,7 @@ def test_parser():
     assert not _same("2.0", "2") and not _same("MAX_STEPS", "CONVERGED")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("i", range(len(BLOCKS)))
 def test_block_alone(i):
@@ -144,6 +149,7 @@ def test_block_alone(i):
         _check_promises(code, output, f"README block {i}")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_blocks_in_order():
     parts, checked = [], {}
@@ -157,5 +163,7 @@ def test_blocks_in_order():
     output = _python("\n".join(parts), timeout=840)
     pieces = re.split(r"^<<< README block (\d+) >>>$", output, flags=re.M)
     outputs = {int(k): text for k, text in zip(pieces[1::2], pieces[2::2])}
-    for i, code in checked.items():
-        _check_promises(code, outputs[i], f"README block {i}, run after the others")
+    promised = sum(_check_promises(code, outputs[i], f"README block {i}, run after the others")
+                   for i, code in checked.items())
+    # the quick start's and the batch example's promises at least (4; 5 with MuJoCo)
+    assert promised >= 4, f"only {promised} promises checked in blocks {sorted(checked)}"

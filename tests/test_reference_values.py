@@ -8,7 +8,11 @@ import jaxgrasp
 METHODS = {"BF": "exact", "H1": "h1", "H2": "h2"}
 
 
-@pytest.mark.parametrize("nc", [3, 4, 5, 6])
+SLOW = pytest.mark.slow  # nc = 4 is the fast tier's: one search program per method
+
+
+@pytest.mark.parametrize("nc", [pytest.param(3, marks=SLOW), 4, pytest.param(5, marks=SLOW),
+                                pytest.param(6, marks=SLOW)])
 @pytest.mark.parametrize("key", ["BF", "H1", "H2"])
 def test_syngrasp_convention(ref_grasps, syngrasp_values, nc, key):
     want = syngrasp_values["values"][str(nc)][key]
@@ -23,7 +27,7 @@ def test_syngrasp_convention(ref_grasps, syngrasp_values, nc, key):
     assert int(r.n_unconverged) == 0
 
 
-@pytest.mark.parametrize("nc", [3, 4])
+@pytest.mark.parametrize("nc", [pytest.param(3, marks=SLOW), 4])
 def test_paper_convention(ref_grasps, syngrasp_values, nc):
     want = syngrasp_values["paper_convention"]["values"][str(nc)]["BF"]
     r = jaxgrasp.pgr(ref_grasps[nc], method="exact")

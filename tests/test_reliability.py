@@ -27,7 +27,8 @@ def _bad(parts, **change):
 @pytest.mark.parametrize("change,error,match", [
     (lambda p: dict(J=p["J"][:6]), ValueError, r"J: expected shape \(\.\.\., 3\*nc=9"),
     (lambda p: dict(S=p["S"][:5]), ValueError, "S: expected shape"),
-    (lambda p: dict(S=p["S"][:, :0]), ValueError, "at least one synergy"),
+    (lambda p: dict(S=p["S"][:, :0]), ValueError, r"^S: expected at least one synergy column \(nz"
+                                                  r" >= 1\)"),
     (lambda p: dict(points=p["points"] * np.nan), ValueError, "points: non-finite"),
     (lambda p: dict(normals=p["normals"] * 0), ValueError, "normals: a zero normal"),
     (lambda p: dict(normals=p["normals"] * 1.01), ValueError, "normals: expected unit vectors"),
@@ -35,7 +36,8 @@ def _bad(parts, **change):
     (lambda p: dict(Kq=np.triu(np.ones((21, 21))) + np.eye(21)), ValueError, "Kq: not symm"),
     (lambda p: dict(Kq=np.diag(np.r_[np.ones(20), -1.0])), ValueError, "Kq: not positive def"),
     (lambda p: dict(Kz=-np.eye(3)), ValueError, "Kz: not positive definite"),
-    (lambda p: dict(points=p["points"].astype(np.float32)), TypeError, "float64"),
+    (lambda p: dict(points=p["points"].astype(np.float32)), TypeError, r"^points: got dtype"
+        r" float32; jaxgrasp needs float64"),
 ])
 def test_single_grasp_errors_name_the_argument(parts, change, error, match):
     with pytest.raises(error, match=match):
@@ -43,8 +45,10 @@ def test_single_grasp_errors_name_the_argument(parts, change, error, match):
 
 
 @pytest.mark.parametrize("params,match", [
-    (dict(mu=0.0), "params.mu"), (dict(fmin=-1.0), "params.fmin"),
-    (dict(fmin=30.0), "params.fmax"), (dict(k=0.0), "params.k"),
+    (dict(mu=0.0), r"params\.mu: expected a friction coefficient > 0"),
+    (dict(fmin=-1.0), r"params\.fmin: expected a minimum normal force >= 0"),
+    (dict(fmin=30.0), r"params\.fmax: expected a maximum force > fmin"),
+    (dict(k=0.0), r"params\.k: expected a barrier margin > 0"),
 ])
 def test_bad_parameters(parts, params, match):
     g = _bad(parts)()
@@ -62,6 +66,7 @@ def test_validate_gives_a_string_for_one_grasp_and_an_array_for_a_batch(parts):
     assert reasons.shape == (2,) and reasons.tolist() == ["", ""]
 
 
+@pytest.mark.slow
 def test_a_bad_grasp_in_a_batch_is_flagged_and_poisons_nothing(parts):
     n = 6
     P = np.repeat(parts["points"][None], n, 0)

@@ -31,6 +31,7 @@ print("ok", float(r.value[0]))
 """
 
 
+@pytest.mark.slow
 def test_large_vmapped_batch_does_not_hang():
     """jaxlib 0.10.2 was seen to deadlock in vmapped LAPACK programs at batch >= 2048.
 
@@ -45,6 +46,7 @@ def test_large_vmapped_batch_does_not_hang():
     assert out.stdout.startswith("ok")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="Linux only")
 def test_a_compiled_search_maps_few_code_regions(hand):
     # with XLA's default fusion emitters a PGR program maps ~2,200 JIT code regions and a
@@ -60,6 +62,7 @@ def test_a_compiled_search_maps_few_code_regions(hand):
     assert maps() - before < 1200
 
 
+@pytest.mark.slow
 def test_chunked_equals_unchunked(hand):
     g = hand.grasp(hands.reference_contacts(4))
     n = 10
@@ -75,6 +78,7 @@ def test_chunked_equals_unchunked(hand):
     assert int(ex_small.n_feasible) == int(ex_big.n_feasible)
 
 
+@pytest.mark.slow
 def test_benchmark_smoke(tmp_path):
     """benchmarks/run.py --quick runs every part of the suite and writes what it promises."""
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick",

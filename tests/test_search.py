@@ -165,6 +165,7 @@ def test_engine_calls_no_lapack(ref_grasps):
             assert f"= {name}[" not in text and f"= {name} " not in text, name
 
 
+@pytest.mark.slow
 def test_two_host_devices_agree_with_one(ref_grasps):
     """Candidates and grasp batches shard over two CPU devices; results are identical."""
     assert len(jax.local_devices()) >= 2, jax.local_devices()  # conftest: at least 2

@@ -26,6 +26,7 @@ def _main(monkeypatch):
     return importlib.import_module("sim_success").main
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_quick_run_writes_finite_scores_and_labels(tmp_path, monkeypatch, capsys):
     main = _main(monkeypatch)
