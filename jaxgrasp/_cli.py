@@ -21,15 +21,11 @@ def _demo(args) -> int:
     import numpy as np
 
     import jaxgrasp
-    from jaxgrasp import db, hands
+    from jaxgrasp import db, hands, scoring
     from jaxgrasp._cache import count_compilations, stored_program
 
     ncs = list(dict.fromkeys(args.nc))
-    for nc in ncs:
-        hands.reference_contacts(nc)  # an unknown nc is refused before anything compiles
-    if not 1 <= args.h <= min(ncs):
-        raise ValueError(f"--h: expected an integer in [1, {min(ncs)}] (the smallest --nc), "
-                         f"got {args.h}")
+    _check_demo_options(args, ncs)
     # Up to nc = 6 the searches compile for seconds and run for milliseconds: without XLA's
     # optimisations the exact search of nc 3..6 compiles 2-3x faster (2-core machine)
     # and runs in 0.4 s instead of 0.05 s. Their candidates (<= 729) fill less than one
@@ -115,26 +111,32 @@ def _demo(args) -> int:
         r, dt = futures[name].result()
         print(f" {dt:.1f} s", file=sys.stderr, flush=True)
         value, states, status = (np.asarray(x) for x in (r.value, r.states, r.status))
-        conf, solved, feas = (np.asarray(x) for x in (r.n_configurations, r.n_solved,
-                                                      r.n_feasible))
+        counts = {k: np.asarray(getattr(r, f)) for k, f in (
+            ("configurations", "n_configurations"), ("solved", "n_solved"),
+            ("feasible", "n_feasible"))}
+        # None (null, an empty cell) where the status says the engine's values are stand-ins
+        known, with_counts = scoring.has_states(status), scoring.has_counts(status)
         batch = []
         for i, nc in enumerate(ncs):
             v = float(value[i])
             batch.append(dict(
                 nc=nc, measure=name, value=v if math.isfinite(v) else None,
-                states=states[i, :nc].tolist(),  # the real contacts come first
-                status=jaxgrasp.Status(int(status[i])).name, configurations=int(conf[i]),
-                solved=int(solved[i]), feasible=int(feas[i]), seconds=dt,
+                # the real contacts come first
+                states=states[i, :nc].tolist() if known[i] else None,
+                status=jaxgrasp.Status(int(status[i])).name,
+                **{k: int(c[i]) if with_counts[i] else None for k, c in counts.items()},
+                seconds=dt,
             ))
         rows += batch
         if not args.json:
             for j, row in enumerate(batch):
-                st = "".join(str(s) for s in row["states"])
+                st = "".join(str(s) for s in row["states"] or ())
                 v = "nan" if row["value"] is None else f"{row['value']:.6g}"
                 t = f"{dt:>9.2f}" if j == 0 else ""
+                c, so, fe = ("" if row[k] is None else row[k]
+                             for k in ("configurations", "solved", "feasible"))
                 print(f"{row['nc']:>3}  {row['measure']:<14} {v:>14}  {st:<20} "
-                      f"{row['status']:<10} {row['configurations']:>8} {row['solved']:>8} "
-                      f"{row['feasible']:>8} {t}".rstrip(), flush=True)
+                      f"{row['status']:<10} {c:>8} {so:>8} {fe:>8} {t}".rstrip(), flush=True)
     stack.close()
     n = counted.compiled
     print(f"programs: {n} compiled" + (f", {counted.loaded} read from the compilation cache"
@@ -148,36 +150,30 @@ def _demo(args) -> int:
         json.dump(rows, sys.stdout, indent=1, allow_nan=False)
         print()
     else:
-        print("states: 1 attached, 2 sliding, 3 detached; solved: the configurations the "
-              "search had to solve (the others are infeasible by counting or bounded below "
-              "the best); feasible: of those; time: one call for all nc of a method, "
-              "compilation included (H2's call runs beside the others)")
+        print("states: 1 attached, 2 sliding, 3 detached (none for an INFEASIBLE, "
+              "NONFINITE or INVALID result); solved: the configurations the search had to "
+              "solve (the others are infeasible by counting or bounded below the best); "
+              "feasible: of those (no counts for NONFINITE or INVALID); time: one call for all "
+              "nc of a method, compilation included (H2's call runs beside the others)")
         if args.figure:
             print(f"figure: {args.figure}")
     return EXIT_OK if all(r["status"] in ("CONVERGED", "INFEASIBLE") for r in rows) \
         else EXIT_UNCONVERGED
 
 
-def _check_score_options(args) -> None:
-    """Every option that needs no database, before any file is touched (CLI words)."""
-    import os
+def _check_demo_options(args, ncs) -> None:
+    """The demo's options, before anything compiles: the library's own checks (main() puts
+    their argument names in option names)."""
+    from jaxgrasp import hands
+    from jaxgrasp._checks import check_eta, check_h
+    from jaxgrasp._params import check_param_rules
 
-    from jaxgrasp import scoring
-
-    if args.chunk < 1:
-        raise ValueError(f"--chunk: expected a positive number of grasps, got {args.chunk}")
-    if args.h < 1:
-        raise ValueError(f"--h: expected a positive number of attached contacts, got {args.h}")
-    if args.devices is not None and args.devices < 1:
-        raise ValueError(f"--devices: expected a positive number, got {args.devices}")
-    try:
-        scoring.check_params({k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")})
-    except ValueError as err:
-        raise ValueError(f"--{err}") from None
-    if not os.path.exists(args.db):
-        raise FileNotFoundError(f"no such file: {args.db}")
-    scoring.check_output(args.out, args.method, args.chunk, resume=args.resume,
-                        overwrite=args.overwrite)
+    for nc in ncs:
+        hands.reference_contacts(nc)  # an unknown nc
+    check_h(args.h, min(ncs))  # H2 of every --nc
+    check_eta(args.eta)
+    hands.paradigmatic().synergy_matrix(args.synergies)
+    check_param_rules({k: getattr(args, k) for k in PARAMS})
 
 
 def _score(args) -> int:
@@ -185,10 +181,13 @@ def _score(args) -> int:
 
     from jaxgrasp import _distributed, scoring
 
-    _check_score_options(args)
+    # what needs neither the database nor the devices, before a distributed launch; the
+    # library checks the rest before it writes anything
+    scoring.check_output(args.out, args.method, args.chunk, resume=args.resume,
+                         overwrite=args.overwrite)
     launch = _distributed.launch_options(args.distributed, args.coordinator,
                                          args.num_processes, args.process_id)
-    params = {k: getattr(args, k) for k in ("mu", "fmin", "fmax", "k")}
+    params = {k: getattr(args, k) for k in PARAMS}
     options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
                    resume=args.resume, overwrite=args.overwrite, params=params,
                    devices=args.devices, lam=args.lam, progress=not args.quiet)
@@ -207,9 +206,10 @@ def _score(args) -> int:
                 _distributed.shutdown()
     except scoring.ScoreInterrupted as stop:
         s = stop.summary
+        of = "" if str(stop.out) == str(args.out) else f" (for {args.out})"
         print(f"jaxgrasp: interrupted: {s['scored_rows']} of {s['grasps']} grasps are "
-              f"committed to {s.get('part', args.out)}; to score the rest, run the same "
-              "command with --resume", file=sys.stderr)
+              f"committed to {stop.out}{of}; to score the rest, run the same command with "
+              "--resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     # strict JSON (no NaN); stdout, or stderr with --quiet
     print(json.dumps(summary, allow_nan=False), file=sys.stderr if args.quiet else sys.stdout)
@@ -276,16 +276,21 @@ def _bench(argv) -> int:
     return EXIT_OK
 
 
+PARAMS = ("mu", "fmin", "fmax", "k")
+
+
 def _add_params(p):
     from jaxgrasp._params import DEFAULTS
 
-    for name, what in (("mu", "friction coefficient"), ("fmin", "minimum normal force"),
-                       ("fmax", "maximum force"), ("k", "barrier margin")):
+    for name, what in zip(PARAMS, ("friction coefficient", "minimum normal force",
+                                   "maximum force", "barrier margin")):
         p.add_argument(f"--{name}", type=float, default=DEFAULTS[name],
                        help=f"{what} (default {DEFAULTS[name]:g})")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from jaxgrasp import scoring
+
     parser = argparse.ArgumentParser(
         prog="jaxgrasp",
         description="Grasp robustness (PCR, PGR) of underactuated compliant hands. "
@@ -308,9 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="reference grasps by number of contacts (3 4 5 6 8 9 10 12 15)")
     demo.add_argument("--convention", choices=("paper", "syngrasp"), default="paper",
                       help="the paper's model or SynGrasp 2.2's (default: paper)")
-    demo.add_argument("--synergies", type=int, default=3, help="number of Santello synergies")
-    demo.add_argument("--h", type=int, default=3, help="attached contacts of H2")
-    demo.add_argument("--eta", type=float, default=1.0, help="H1 margin, degrees")
+    demo.add_argument("--synergies", type=int, default=3,
+                      help="number of Santello synergies (default 3)")
+    demo.add_argument("--h", type=int, default=3, help="attached contacts of H2 (default 3)")
+    demo.add_argument("--eta", type=float, default=1.0, help="H1 margin, degrees (default 1)")
     _add_params(demo)
     demo.add_argument("--json", action="store_true",
                       help="print JSON instead of a table (strict: a NaN value is null)")
@@ -330,18 +336,23 @@ def build_parser() -> argparse.ArgumentParser:
                     "non-finite (flagged in its status).")
     sc.add_argument("db", help="database file (.h5 or .npz)")
     sc.add_argument("--out", required=True, help="results file (.h5, .csv or .parquet)")
-    sc.add_argument("--method", choices=("pcr", "exact", "h1", "h2"), default="exact",
+    sc.add_argument("--method", choices=scoring.METHODS, default="exact",
                     help="pcr, or the PGR by exact search or heuristic h1 / h2 (default: exact)")
     sc.add_argument("--h", type=int, default=3, help="attached contacts of H2 (default 3)")
     sc.add_argument("--convention", choices=("paper", "syngrasp"), default="paper",
                     help="the paper's model or SynGrasp 2.2's (default: paper)")
     sc.add_argument("--chunk", type=int, default=1024,
                     help="grasps per chunk (default 1024; a chunk of a PGR method is one work "
-                         "queue of configurations)")
+                         "queue of configurations; a database of fewer grasps is one chunk "
+                         "of the power of two at or above its size, at least "
+                         f"{scoring.chunk_for(1024, 1)}; the results do not depend on it)")
     sc.add_argument("--resume", action="store_true",
-                    help="continue an interrupted run (Ctrl-C stops at a chunk boundary, exit "
-                         "130); without an earlier output, a fresh run")
-    sc.add_argument("--overwrite", action="store_true", help="replace an existing output")
+                    help="continue an interrupted run (Ctrl-C stops once the chunk being "
+                         "scored is committed, a second Ctrl-C at once; exit 130): its .h5 "
+                         "output or the OUT.ckpt.h5 checkpoint of a CSV / Parquet output; "
+                         "without either, a fresh run")
+    sc.add_argument("--overwrite", action="store_true",
+                    help="replace an existing output (and checkpoint); not with --resume")
     sc.add_argument("--devices", type=int, default=None, help="local devices (default all)")
     sc.add_argument("--lam", action="store_true", help="also store the contact forces")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -380,10 +391,13 @@ def build_parser() -> argparse.ArgumentParser:
                                     "with random contact sets, SynGrasp's default object.")
     ex.add_argument("out", help="output file (.h5 or .npz)")
     ex.add_argument("--n", type=int, default=1000, help="grasps (default 1000)")
-    ex.add_argument("--nc-min", type=int, default=3)
-    ex.add_argument("--nc-max", type=int, default=6)
-    ex.add_argument("--synergies", type=int, default=3)
-    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--nc-min", type=int, default=3,
+                    help="fewest contacts of a grasp (default 3)")
+    ex.add_argument("--nc-max", type=int, default=6,
+                    help="most contacts of a grasp (default 6)")
+    ex.add_argument("--synergies", type=int, default=3,
+                    help="number of Santello synergies (default 3)")
+    ex.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     ex.set_defaults(func=_example_db)
 
     pl = sub.add_parser("plot", help="draw results: histograms, scatter, per-object summary",
@@ -411,19 +425,54 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cli_message(err) -> str:
-    """The error in the command line's words."""
+#: the library's argument names that differ from the options' destinations
+_ARGUMENT_OPTIONS = {"eta_deg": "eta"}
+
+
+def _options(parser, command) -> dict:
+    """``{dest: option}`` of a command's options (``"mu": "--mu"``)."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {a.dest: a.option_strings[-1] for a in sub.choices[command]._actions
+            if a.option_strings and a.dest != "help"}
+
+
+def _cli_message(err, options=None) -> str:
+    """The library's error in the command line's words: a message that starts with
+    argument names (``"mu: ..."``, ``"resume, overwrite: ..."``) starts with the command's
+    option names (``"--mu: ..."``); resume and overwrite are the options."""
     from jaxgrasp import scoring
 
     if isinstance(err, scoring.OutputExistsError):
-        return (f"out: {err.path} exists; pass --resume to continue it or --overwrite to "
+        text = (f"out: {err.what()}; pass --resume to continue it or --overwrite to "
                 "replace it")
-    if isinstance(err, scoring.ResumeError):
-        return f"{err.reason}; pass --overwrite to score it again"
-    return str(err)
+    elif isinstance(err, scoring.ResumeError):
+        text = f"{err.reason}; pass --overwrite to score it again"
+    else:
+        text = str(err)
+    head, sep, rest = text.partition(": ")
+    names = [_ARGUMENT_OPTIONS.get(x, x) for x in head.split(", ")]
+    if sep and options and all(x in options for x in names):
+        return ", ".join(options[x] for x in names) + sep + rest
+    return text
 
 
 def main(argv=None) -> int:
+    """Run the command line ``argv`` (default: the process's own arguments)."""
+    rc = _main(argv)
+    if rc == EXIT_INTERRUPTED and argv is None:
+        # the process's own command, stopped by Ctrl-C and answered, its files closed: it
+        # ends here. A chunk or program abandoned by a second Ctrl-C may still be compiling
+        # on a daemon thread, which the interpreter's shutdown would abort inside XLA
+        # (SIGABRT), and a further Ctrl-C during JAX's exit handlers would print a traceback
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
+
+
+def _main(argv) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:
         # the suite parses its own options (--help, --quick, ...); benchmarks measure
@@ -444,7 +493,8 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["demo"] + argv  # `jaxgrasp [demo options]` is `jaxgrasp demo [options]`
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     # the command owns its process: jaxgrasp's settings, and the compilation cache so that
     # later runs reuse its compiled programs
     import jaxgrasp
@@ -454,8 +504,14 @@ def main(argv=None) -> int:
             jaxgrasp.setup(compilation_cache=True)
         return args.func(args)
     except (ValueError, OSError) as err:  # bad options or files: a message, not a traceback
-        print(f"jaxgrasp: error: {_cli_message(err)}", file=sys.stderr)
+        print(f"jaxgrasp: error: {_cli_message(err, _options(parser, args.command))}",
+              file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # Ctrl-C outside a command's own handling
+        hint = ("; what is committed stays: to score the rest, run the same command with "
+                "--resume" if args.command == "score" else "")
+        print(f"\njaxgrasp: interrupted{hint}", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

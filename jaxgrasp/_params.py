@@ -25,7 +25,7 @@ PARAM_RULES = (
 )
 
 
-def check_param_rules(values: dict, *, label: str = "{name}", index: str = "index") -> None:
+def check_param_rules(values: dict, *, label="{name}", index: str = "index") -> None:
     """Refuse parameter values that break :data:`PARAM_RULES` or are not finite: the one
     check of the measures' params, ``jaxgrasp score``'s options and a database's columns.
 
@@ -34,7 +34,7 @@ def check_param_rules(values: dict, *, label: str = "{name}", index: str = "inde
         (per contact, per grasp).
       label: how a message names a parameter, ``{name}`` standing for its name:
         ``"params.{name}"`` (the measures), ``"{name}"`` (an option),
-        ``"db.h5: dataset '{name}'"`` (a database's column).
+        ``"db.h5: dataset '{name}'"`` (a database's column); or a function of the name.
       index: what one position of an array value is called (``"row"`` for a database).
 
     Raises:
@@ -55,7 +55,7 @@ def check_param_rules(values: dict, *, label: str = "{name}", index: str = "inde
         pos = tuple(int(i) for i in bad)
         v = float(np.broadcast_to(p[name], ok.shape)[pos])
         fmin = float(np.broadcast_to(p["fmin"], ok.shape)[pos]) if name == "fmax" else None
-        where = label.format(name=name)
+        where = label(name) if callable(label) else label.format(name=name)
         if ok.ndim:
             where += f", {index} {pos[0] if ok.ndim == 1 else pos}"
         raise ValueError(

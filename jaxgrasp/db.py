@@ -215,6 +215,10 @@ def read(path) -> GraspDB:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
         except (ValueError, OSError) as e:
+            if "allow_pickle" in str(e):  # pickled objects: loading them could run code
+                raise LayoutError(f"{path}: holds a dataset of Python objects, which is not "
+                                  "loaded (it could run code); write it again with "
+                                  "jaxgrasp.db.write, which stores strings as text") from None
             raise LayoutError(f"{path}: not a readable NPZ file ({e})") from None
     else:
         import h5py
@@ -239,9 +243,27 @@ _DB_SUFFIXES = (".h5", ".hdf5", ".npz")
 
 
 def _check_suffix(path: pathlib.Path) -> None:
+    """A database path: its suffix, and a folder that exists (a missing one is named, not
+    the temporary file that could not be made in it)."""
     if path.suffix not in _DB_SUFFIXES:
         raise ValueError(f"out: expected a database path ending in .h5, .hdf5 or .npz, got "
                          f"{path}")
+    if not path.parent.is_dir():
+        raise ValueError(f"out: no folder {path.parent} for {path.name} (expected an existing "
+                         "folder)")
+
+
+def _storable(name: str, v: np.ndarray) -> np.ndarray:
+    """``v`` as :func:`read` reads it back: strings (an object or bytes array of them) as a
+    fixed-width unicode array, which an NPZ file stores without pickling."""
+    if v.dtype.kind not in "OS":
+        return v
+    other = [x for x in v.ravel() if not isinstance(x, (str, bytes))]
+    if other:
+        raise LayoutError(f"dataset {name!r}: expected numbers or strings, got an object of "
+                          f"type {type(other[0]).__name__}")
+    return np.array([x.decode() if isinstance(x, bytes) else x for x in v.ravel()],
+                    dtype=str).reshape(v.shape)
 
 
 def write(path, arrays: dict, **attrs) -> pathlib.Path:
@@ -251,7 +273,7 @@ def write(path, arrays: dict, **attrs) -> pathlib.Path:
     """
     path = pathlib.Path(path)
     _check_suffix(path)
-    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    arrays = {k: _storable(k, np.asarray(v)) for k, v in arrays.items()}
     if "mask" not in arrays and "points" in arrays:
         arrays["mask"] = np.ones(arrays["points"].shape[:2], bool)
     _check(dict(arrays), str(path), attrs)  # on a copy: kinematics are not stored

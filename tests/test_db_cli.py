@@ -7,6 +7,7 @@ import importlib.util
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -71,6 +72,13 @@ def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
                         progress=False)
     assert full["complete"] and full["status"] == {"CONVERGED": 40}
     ref = scoring.read_results(tmp_path / "full.h5")
+    # the steady rate: the later chunks' own rows over their own seconds, each chunk timed
+    # from reading its grasps to its results on the host (the last one too: a whole chunk's
+    # search, not only its writing)
+    secs = ref["seconds"]
+    assert full["chunks_scored"] == 5 and secs.shape == (5,)
+    assert full["steady_grasps_per_s"] == pytest.approx(32 / secs[1:].sum(), rel=1e-12)
+    assert secs[-1] > 0.2 * np.median(secs[1:-1]), secs
     # against the direct, unpadded computation
     for i in (0, 7, 33):
         k = int(d.mask[i].sum())
@@ -80,8 +88,8 @@ def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
         r = jaxgrasp.pgr(g)
         np.testing.assert_allclose(ref["value"][i], r.value, rtol=1e-10)
         assert "".join(map(str, ref["states"][i][:k])) == "".join(map(str, r.states.tolist()))
-    # Ctrl-C while the third chunk starts: the two chunks before it are committed, the third
-    # is dropped; then resumed: the same rows, nothing scored twice
+    # Ctrl-C while the third chunk is being scored: it is still committed, and no fourth one
+    # starts; then resumed: the same rows, nothing scored twice
     part = tmp_path / "part.h5"
     starts = []
 
@@ -97,9 +105,11 @@ def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
         scoring.score(example, part, method="exact", chunk=8, progress=False)
     monkeypatch.setattr(jaxgrasp, "pgr", pgr)
     s1 = stopped.value.summary
-    assert not s1["complete"] and s1["scored_rows"] == 16
+    assert not s1["complete"] and s1["scored_rows"] == 24 and len(starts) == 3
     s2 = scoring.score(example, part, method="exact", chunk=8, progress=False, resume=True)
-    assert s2["complete"] and s2["chunks_scored"] == 3
+    assert s2["complete"] and s2["chunks_scored"] == 2
+    assert s2["steady_grasps_per_s"] is None and "2 chunks scored in this run; a steady " \
+        "rate needs 3" in s2["steady_grasps_per_s_missing"]
     got = scoring.read_results(part)
     np.testing.assert_array_equal(got["index"], np.arange(40))
     np.testing.assert_array_equal(got["value"], ref["value"])
@@ -136,29 +146,123 @@ def _check_resumed(out, dbf, before, every):
     return resumed
 
 
+class _Stderr:
+    """The lines a process writes to stderr, each with the time it arrived (read on a thread:
+    tqdm's bar ends its updates with carriage returns, so those count as line ends too)."""
+
+    def __init__(self, proc):
+        import threading
+
+        self.lines = []
+        self._stream = proc.stderr
+        self._thread = threading.Thread(target=self._read, args=(proc.stderr,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream):
+        self.partial = (None, "")  # the line being written: (when it began, its text)
+        for ch in iter(lambda: stream.read(1), ""):
+            t, buf = self.partial
+            if ch in "\r\n":
+                if buf:
+                    self.lines.append((t, buf))
+                self.partial = (None, "")
+            else:
+                self.partial = (time.time() if t is None else t, buf + ch)
+        if self.partial[1]:
+            self.lines.append(self.partial)
+
+    def wait_for(self, words, timeout=600):
+        """The time the first line with ``words`` began (None after ``timeout`` s); the line
+        being written counts (a line ended only when its step is done)."""
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            for t, line in list(self.lines) + [getattr(self, "partial", (None, ""))]:
+                if words in line:
+                    return t
+            if not self._thread.is_alive():
+                return None
+            time.sleep(0.01)
+        return None
+
+    def text(self):
+        """Everything, once the process has closed its stderr."""
+        self._thread.join(timeout=60)
+        self._stream.close()
+        return "\n".join(line for _, line in self.lines)
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_ctrl_c_stops_at_a_chunk_boundary_and_resume_completes(tmp_path):
+def test_ctrl_c_is_answered_at_once_and_the_checkpoint_is_guarded(tmp_path):
     dbf = tmp_path / "db.h5"
     rc, err = _run_main("example-db", dbf, "--n", 1200, "--nc-min", 3, "--nc-max", 4, "--seed", 3)
     assert rc == 0, err
-    out = tmp_path / "pcr.h5"
+    out = tmp_path / "pcr.csv"
+    ckpt = scoring.checkpoint_path(out)
+    assert ckpt.name == "pcr.csv.ckpt.h5"
     cmd = [sys.executable, "-m", "jaxgrasp", "score", str(dbf), "--out", str(out), "--method",
-           "pcr", "--chunk", "8", "--quiet"]
+           "pcr", "--chunk", "8"]
     env = dict(os.environ, JAXGRASP_CPU_DEVICES="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=env)
-    assert _wait_for_chunks(proc, out, 3), "the run finished before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert "interrupted" in err and "--resume" in err and "Traceback" not in err, err
-    stopped = scoring.read_results(out)
+    err = _Stderr(proc)
+    assert _wait_for_chunks(proc, ckpt, 3), "the run finished before it could be interrupted"
+    sent = time.time()
+    os.kill(proc.pid, signal.SIGINT)
+    answered = err.wait_for("Ctrl-C: stopping once the chunk being scored is committed")
+    proc.wait(timeout=120)
+    text = err.text()
+    assert answered is not None and answered - sent < 2.0, text  # at once, not at the chunk's end
+    assert proc.returncode == 130, text
+    assert f"committed to {ckpt} (for {out}); to score the rest, run the same command with " \
+           "--resume" in text and "Traceback" not in text, text
+    assert not out.exists()
+    stopped = scoring.read_results(ckpt)
     assert 3 * 8 <= len(stopped["index"]) < 1200 and len(stopped["index"]) % 8 == 0
-    rc, err = _run_main(*cmd[3:], "--resume")  # the same command, in this process
+    # the same command again: the checkpoint is refused, named, and left as it was
+    before = ckpt.read_bytes()
+    rc, err = _run_main(*cmd[3:])
+    assert rc == 2 and err.count("\n") == 1, err
+    assert f"{ckpt} exists (the checkpoint of an unfinished run into {out}); pass --resume to " \
+           "continue it or --overwrite to replace it" in err, err
+    rc, err = _run_main(*cmd[3:], "--resume", "--overwrite")
+    assert rc == 2 and "--resume, --overwrite: expected at most one" in err, err
+    assert ckpt.read_bytes() == before and not out.exists()
+    rc, err = _run_main(*cmd[3:], "--resume", "--quiet")  # the same command, in this process
     assert rc == 0, err
+    assert out.exists() and not ckpt.exists()
     _check_resumed(out, dbf, stopped, every=7)
 
 
+@pytest.mark.timeout(600)
+def test_a_second_ctrl_c_stops_at_once_with_the_hint(tmp_path):
+    dbf = tmp_path / "db.h5"
+    db.example_db(dbf, n=600, nc_range=(3, 4), seed=6)
+    out = tmp_path / "h1.h5"
+    # the first chunk compiles a program no other test uses: Ctrl-C comes while it compiles
+    cmd = [sys.executable, "-m", "jaxgrasp", "score", str(dbf), "--out", str(out), "--method",
+           "h1", "--chunk", "96"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, JAXGRASP_CPU_DEVICES="1"))
+    err = _Stderr(proc)
+    assert err.wait_for("PGR h1 for chunks of 96 grasps, nc 4") is not None, err.text()
+    sent = time.time()
+    os.kill(proc.pid, signal.SIGINT)
+    answered = err.wait_for("Ctrl-C: stopping once")
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    ended = time.time()
+    text = err.text()
+    assert answered is not None and answered - sent < 2.0, text
+    assert proc.returncode == 130 and ended - sent < 20, text
+    assert "to score the rest, run the same command with --resume" in text, text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    got = scoring.read_results(out)  # whole: what it holds is committed
+    assert len(got["index"]) % 96 == 0 and np.all(got["status"] >= 0)
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_cli_end_to_end_kill_and_resume(tmp_path):
     big = tmp_path / "big.h5"
@@ -270,15 +374,24 @@ def test_known_hand_database_of_joint_angles_and_contacts(tmp_path):
 def _run_main(*args):
     """``jaxgrasp ARGS`` in this process: its exit code and stderr. The tests that need the
     command's own process (a signal, a kill, the process settings) run it with ``_cli``."""
+    rc, _, err = _run_main_out(*args)
+    return rc, err
+
+
+def _run_main_out(*args):
+    """``jaxgrasp ARGS`` in this process: its exit code, stdout and stderr."""
     import contextlib
     import io
 
     from jaxgrasp._cli import main
 
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        rc = main([str(a) for a in args])
-    return rc, err.getvalue()
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as done:  # argparse: --help, usage errors
+            rc = done.code
+    return rc, out.getvalue(), err.getvalue()
 
 
 def test_cli_refuses_bad_input_before_writing_anything(example, tmp_path):
@@ -286,16 +399,28 @@ def test_cli_refuses_bad_input_before_writing_anything(example, tmp_path):
     for bad, words in ((("--mu", -1), "--mu: expected a friction coefficient > 0"),
                        (("--fmin", 5, "--fmax", 2), "--fmax: expected a maximum force > fmin"),
                        (("--k", 0), "--k: expected a barrier margin > 0"),
-                       (("--chunk", 0), "--chunk: expected a positive number"),
-                       (("--out", tmp_path / "r.txt"), "expected a .h5, .csv or .parquet")):
+                       (("--chunk", 0), "--chunk: expected a positive integer, got 0"),
+                       (("--mu", "inf"), "--mu: expected a friction coefficient > 0, got inf"),
+                       (("--devices", 99), "--devices: expected an integer in [1, "),
+                       (("--method", "h2", "--h", 9), "--h: expected an integer in [1, nc=5]"),
+                       (("--resume", "--overwrite"), "--resume, --overwrite: expected at most "
+                                                     "one"),
+                       (("--out", tmp_path / "r.txt"), "expected a .h5, .csv or .parquet"),
+                       # the folder the user named, not a temporary file in it
+                       (("--out", tmp_path / "nodir" / "r2.h5"),
+                        f"--out: no folder {tmp_path / 'nodir'} for r2.h5 (expected an "
+                        "existing folder)")):
         args = ("score", example, "--out", out, *bad)
         rc, err = _run_main(*args)
         assert rc == 2 and err.count("\n") == 1 and words in err, err
         assert list(tmp_path.iterdir()) == [], bad  # nothing written
     rc, err = _run_main("score", tmp_path / "none.h5", "--out", out)
-    assert rc == 2 and err.strip() == f"jaxgrasp: error: no such file: {tmp_path / 'none.h5'}"
+    assert rc == 2 and err.strip() == \
+        f"jaxgrasp: error: database: no such file: {tmp_path / 'none.h5'}"
     rc, err = _run_main("example-db", tmp_path / "db.txt")
     assert rc == 2 and "expected a database path ending in .h5" in err
+    rc, err = _run_main("example-db", tmp_path / "nodir" / "db.h5")
+    assert rc == 2 and f"no folder {tmp_path / 'nodir'} for db.h5" in err, err
     rc, err = _run_main("plot", example, "--out", tmp_path / "f.png")
     assert rc == 2 and err.count("\n") == 1 and "not a results file" in err, err
     rc, err = _run_main("plot", tmp_path / "none.h5", "--out", tmp_path / "f.png")
@@ -312,7 +437,10 @@ def test_cli_words_status_names_and_real_states(example, tmp_path):
     rc, err = _run_main("score", example, "--out", out, "--method", "h2", "--resume", "--quiet")
     assert rc == 0 and "starting a fresh run" in err, err
     summary = json.loads(err.strip().splitlines()[-1], parse_constant=_refuse)
-    assert summary["steady_grasps_per_s"] is None  # one chunk: no steady rate, strict JSON
+    # one chunk: no steady rate (strict JSON), and why
+    assert summary["steady_grasps_per_s"] is None and summary["chunks_scored"] == 1
+    assert summary["steady_grasps_per_s_missing"].startswith("1 chunk scored in this run; "
+                                                             "a steady rate needs 3")
     rc, err = _run_main("score", example, "--out", out, "--method", "h2")
     assert rc == 2 and "pass --resume to continue it or --overwrite" in err, err
     rc, err = _run_main("score", example, "--out", out, "--method", "pcr", "--resume")
@@ -328,6 +456,87 @@ def test_cli_words_status_names_and_real_states(example, tmp_path):
         assert len(row["states"]) == int(d.mask[i].sum())  # no padding digits
     h5 = scoring.read_results(out)
     np.testing.assert_array_equal(h5["states"] != 0, d.mask)  # 0: padding in the HDF5 file
+
+
+@pytest.mark.timeout(600)
+def test_a_small_database_is_one_small_chunk_that_says_what_it_compiles(tmp_path):
+    # 3 grasps: one chunk of 8 (a chunk of 1024 computed 1021 copies on every run)
+    hand = hands.paradigmatic()
+    gs = [hand.grasp(hands.reference_contacts(nc)) for nc in (3, 4, 3)]
+    path = db.write(tmp_path / "small.h5", db.from_grasps(gs))
+    out = tmp_path / "r.csv"
+    opts = ("score", path, "--out", out, "--mu", 1, "--fmin", 0.1, "--fmax", 30)
+    rc, stdout, err = _run_main_out(*opts)
+    assert rc == 0, err
+    summary = json.loads(stdout)
+    assert summary["chunk"] == scoring.chunk_for(1024, 3) == 8 and summary["complete"]
+    # what the first chunk compiles, and how long it took, before the bar
+    assert re.search(r"PGR exact for chunks of 8 grasps, nc 4 \((compiled on the first run "
+                     r"only|compiling)\) \.\.\. \d+\.\d s \(\d+ programs compiled", err), err
+    got = scoring.read_results(out)
+    params = jaxgrasp.QualityParams(mu=1.0, fmin=0.1, fmax=30.0)
+    for i, g in enumerate(gs):  # each grasp's own result
+        r = jaxgrasp.pgr(g, params)
+        np.testing.assert_allclose(got["value"][i], float(r.value), rtol=1e-12)
+        assert got["states"][i] == "".join(map(str, r.states.tolist()))
+    rc, stdout, err = _run_main_out(*opts, "--overwrite")  # nothing to compile again
+    assert rc == 0 and " s (0 programs compiled" in err, err
+    np.testing.assert_array_equal(scoring.read_results(out)["value"], got["value"])
+
+
+@pytest.mark.timeout(600)
+def test_rows_without_states_or_counts_are_left_empty(tmp_path):
+    hand = hands.paradigmatic()
+    good = hand.grasp(hands.reference_contacts(3))
+    grasps = [good, good.replace(points=good.points.at[0, 0].set(np.nan)),  # NONFINITE
+              good.replace(normals=good.normals.at[1].set(0.0)),  # INVALID
+              hand.grasp(hands.reference_contacts(3)[:2])]  # rank < 6: INFEASIBLE
+    path = db.write(tmp_path / "bad.h5", db.from_grasps(grasps))
+    names = ["CONVERGED", "NONFINITE", "INVALID", "INFEASIBLE"]
+    for out in (tmp_path / "r.csv", tmp_path / "r.h5"):
+        with pytest.warns(UserWarning, match="invalid values"):
+            scoring.score(path, out, method="exact", progress=False)
+        got = scoring.read_results(out)
+        assert [jaxgrasp.Status(int(s)).name for s in got["status"]] == names
+        if out.suffix == ".csv":
+            with open(out, newline="") as f:
+                rows = list(csv.DictReader(f))
+            assert [r["states"] for r in rows] == ["111", "", "", ""]  # not stand-ins
+            assert [r["n_configurations"] for r in rows] == ["27", "", "", "9"]
+            assert [r["n_solved"] != "" for r in rows] == [True, False, False, True]
+        else:
+            assert np.all(got["states"][1:] == 0) and np.all(got["states"][0, :3] == 1)
+            np.testing.assert_array_equal(got["n_configurations"], [27, 0, 0, 9])
+
+
+def test_what_the_library_writes_it_reads(tmp_path):
+    # object_id as Python strings (an object array, as pandas gives them): an NPZ file that
+    # score reads without pickling
+    arrays = db.from_grasps([hands.paradigmatic().grasp(hands.reference_contacts(3))] * 2)
+    arrays["object_id"] = np.array(["mug", "bottle"], dtype=object)
+    path = db.write(tmp_path / "x.npz", arrays)
+    np.testing.assert_array_equal(db.read(path).object_id, ["mug", "bottle"])
+    rc, err = _run_main("score", path, "--out", tmp_path / "r.csv", "--method", "pcr", "--quiet")
+    assert rc == 0, err
+    np.testing.assert_array_equal(scoring.read_results(tmp_path / "r.csv")["object_id"],
+                                  ["mug", "bottle"])
+    with pytest.raises(db.LayoutError, match="dataset 'object_id': expected numbers or "
+                                             "strings, got an object of type dict"):
+        db.write(tmp_path / "y.npz", dict(arrays, object_id=np.array([{}, {}], dtype=object)))
+
+
+def test_help_names_every_default():
+    for command, options in (("demo", ("--synergies", "--h", "--eta", "--mu", "--fmin",
+                                       "--fmax", "--k")),
+                             ("example-db", ("--n", "--nc-min", "--nc-max", "--synergies",
+                                             "--seed")),
+                             ("score", ("--method", "--h", "--chunk", "--mu"))):
+        rc, text, _ = _run_main_out(command, "--help")
+        assert rc == 0
+        text = " ".join(text.split())  # argparse wraps the lines
+        for option in options:
+            helpline = text.split(f" {option} ")[-1].split(" --")[0]
+            assert "default" in helpline, (command, option, helpline)
 
 
 def _refuse(token):

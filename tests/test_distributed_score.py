@@ -93,6 +93,7 @@ def test_import_then_initialize():
     assert r.returncode == 0, r.stderr[-2000:]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_two_processes_killed_resumed_merged_equal_one(tmp_path):
     path = tmp_path / "db.h5"

@@ -6,7 +6,12 @@ that is the chunk's flag in ``committed`` set and flushed. A run killed at any m
 readable file whose committed chunks are complete; ``resume=True`` scores only the chunks
 not committed. A CSV output is written at the end, atomically (temporary file + rename),
 from its checkpoint ``<out>.ckpt.h5``, which is then removed; so is a ``.parquet`` output
-(needs pyarrow).
+(needs pyarrow). An existing checkpoint, like an existing output, is refused without
+``resume`` (continue it) or ``overwrite`` (start again).
+
+A row whose grasp could not be scored (NONFINITE, INVALID) has no contact states and no
+configuration counts, and an INFEASIBLE row (no feasible configuration) no states: 0 in the
+HDF5 file, empty in a CSV or Parquet file (``NO_STATES``, ``NO_COUNTS``).
 
 Several processes (``jax.distributed``, :func:`score_distributed`) each score a contiguous
 block of the chunks (:func:`jaxgrasp.process_shard` of the chunks) into their own part file
@@ -17,14 +22,16 @@ values as a single-process run of the same options.
 """
 
 from jaxgrasp.scoring._files import (
-    METHODS, RESULT_FIELDS, MergeError, NotResultsError, OutputExistsError, ResumeError,
-    ScoreInterrupted, check_params, checkpoint_path, part_path, read_results,
+    METHODS, NO_COUNTS, NO_STATES, RESULT_FIELDS, MergeError, NotResultsError,
+    OutputExistsError, ResumeError, ScoreInterrupted, checkpoint_path, has_counts, has_states,
+    part_path, read_results,
 )
 from jaxgrasp.scoring._parts import merge, score_distributed, score_part
-from jaxgrasp.scoring._run import check_output, score
+from jaxgrasp.scoring._run import check_output, chunk_for, score
 
 __all__ = [
-    "METHODS", "RESULT_FIELDS", "MergeError", "NotResultsError", "OutputExistsError",
-    "ResumeError", "ScoreInterrupted", "check_output", "check_params", "checkpoint_path",
-    "merge", "part_path", "read_results", "score", "score_distributed", "score_part",
+    "METHODS", "NO_COUNTS", "NO_STATES", "RESULT_FIELDS", "MergeError", "NotResultsError",
+    "OutputExistsError", "ResumeError", "ScoreInterrupted", "check_output", "checkpoint_path",
+    "chunk_for", "has_counts", "has_states", "merge", "part_path", "read_results", "score",
+    "score_distributed", "score_part",
 ]

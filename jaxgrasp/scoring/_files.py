@@ -8,11 +8,18 @@ import re
 
 import numpy as np
 
-from jaxgrasp._checks import check_chunk
+from jaxgrasp._checks import METHODS as PGR_METHODS
+from jaxgrasp._checks import check_chunk, check_method
 from jaxgrasp._io import atomic_path
-from jaxgrasp.quality import METHODS as PGR_METHODS
+from jaxgrasp._result import Status
 
+#: the ``method`` of a run: PCR, or one of :func:`jaxgrasp.pgr`'s (their one list)
 METHODS = ("pcr",) + PGR_METHODS
+#: statuses whose rows have no contact states (no feasible configuration, or a grasp that
+#: could not be scored: the engine's states are stand-ins) and whose rows have no
+#: configuration counts either (stand-in grasps); such fields are left empty
+NO_STATES = (Status.NONFINITE, Status.INVALID, Status.INFEASIBLE)
+NO_COUNTS = (Status.NONFINITE, Status.INVALID)
 RESULT_FIELDS = ("value", "status", "states", "n_configurations", "n_solved")
 SUFFIXES = (".h5", ".hdf5", ".csv", ".parquet")
 FORMAT = "jaxgrasp-results"
@@ -29,12 +36,21 @@ class ResumeError(ValueError):
 
 
 class OutputExistsError(FileExistsError):
-    """``out`` exists and neither resume nor overwrite was asked for."""
+    """``out`` exists, or the checkpoint of an unfinished run into ``out``, and neither
+    resume nor overwrite was asked for. ``path``: the file that exists; ``out``: the output
+    it belongs to (``path`` itself, or the CSV / Parquet file of a checkpoint)."""
 
-    def __init__(self, path):
+    def __init__(self, path, out=None):
         self.path = pathlib.Path(path)
-        super().__init__(f"out: {path} exists; pass resume=True to continue it or "
+        self.out = self.path if out is None else pathlib.Path(out)
+        super().__init__(f"out: {self.what()}; pass resume=True to continue it or "
                          "overwrite=True to replace it")
+
+    def what(self) -> str:
+        """The file that exists, in words."""
+        if self.path == self.out:
+            return f"{self.path} exists"
+        return f"{self.path} exists (the checkpoint of an unfinished run into {self.out})"
 
 
 class NotResultsError(ValueError):
@@ -126,6 +142,8 @@ def read_results(path) -> dict:
         _require_columns(path, table, need)
         out = {k: np.asarray(v) for k, v in table.items()}
         out["states"] = list(table["states"])
+        for name in ("n_configurations", "n_solved"):  # null: no counts, 0 as in HDF5
+            out[name] = np.array([0 if v is None else v for v in table[name]], np.int64)
         return out
     if path.suffix == ".csv":
         import csv
@@ -138,8 +156,9 @@ def read_results(path) -> dict:
                "value": np.array([float(r["value"]) for r in rows]),
                "status": np.array([int(r["status"]) for r in rows], np.int32),
                "states": [r["states"] for r in rows],
-               "n_configurations": np.array([int(r["n_configurations"]) for r in rows]),
-               "n_solved": np.array([int(r["n_solved"]) for r in rows])}
+               # empty: no counts, 0 as in HDF5
+               **{k: np.array([int(r[k] or 0) for r in rows], np.int64)
+                  for k in ("n_configurations", "n_solved")}}
         if rows and "object_id" in rows[0]:
             out["object_id"] = np.array([r["object_id"] for r in rows])
         return out
@@ -195,15 +214,27 @@ def pyarrow_module():
 
 
 def _status_name(code) -> str:
-    from jaxgrasp._result import Status
-
     return Status(int(code)).name
 
 
 def _states_text(row) -> str:
-    """The states of a grasp's real contacts as digits (a padded contact is 0 in the HDF5
-    results and has no digit here)."""
+    """The states of a grasp's real contacts as digits (a padded contact, and every contact
+    of a row without states, is 0 in the HDF5 results and has no digit here)."""
     return "".join(str(int(s)) for s in row if s != 0)
+
+
+def has_states(status) -> np.ndarray:
+    """Per row: whether its states are those of the configuration its value comes from."""
+    return ~np.isin(np.asarray(status), np.asarray(NO_STATES, np.int32))
+
+
+def has_counts(status) -> np.ndarray:
+    """Per row: whether its configuration counts are those of its own search."""
+    return ~np.isin(np.asarray(status), np.asarray(NO_COUNTS, np.int32))
+
+
+def _count_or_none(res, name, j):
+    return int(res[name][j]) if has_counts(res["status"][j]) else None
 
 
 def write_parquet(ckpt, out):
@@ -212,7 +243,9 @@ def write_parquet(ckpt, out):
     cols = {"index": res["index"], "value": res["value"], "status": res["status"],
             "status_name": [_status_name(s) for s in res["status"]],
             "states": [_states_text(row) for row in res["states"]],
-            "n_configurations": res["n_configurations"], "n_solved": res["n_solved"]}
+            # None (null) where the row has no counts
+            **{k: [_count_or_none(res, k, j) for j in range(len(res["status"]))]
+               for k in ("n_configurations", "n_solved")}}
     if "object_id" in res:
         cols["object_id"] = list(res["object_id"])
     with atomic_path(out) as tmp:
@@ -230,20 +263,23 @@ def write_csv(ckpt, out):
         has_id = "object_id" in res
         w.writerow(cols + (["object_id"] if has_id else []))
         for j, i in enumerate(res["index"]):
+            counts = ["" if c is None else c for c in (
+                _count_or_none(res, "n_configurations", j), _count_or_none(res, "n_solved", j))]
             row = [int(i), repr(float(res["value"][j])), int(res["status"][j]),
-                   _status_name(res["status"][j]), _states_text(res["states"][j]),
-                   int(res["n_configurations"][j]), int(res["n_solved"][j])]
+                   _status_name(res["status"][j]), _states_text(res["states"][j]), *counts]
             w.writerow(row + ([res["object_id"][j]] if has_id else []))
 
 
 def output_path(out, method, chunk) -> pathlib.Path:
     """Check the options that need no database; returns ``out`` as a path."""
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    check_method(method, others=("pcr",))
     check_chunk(chunk)
     out = pathlib.Path(out)
     if out.suffix not in SUFFIXES:
         raise ValueError(f"out: expected a .h5, .csv or .parquet path, got {out}")
+    if not out.parent.is_dir():
+        raise ValueError(f"out: no folder {out.parent} for {out.name} (expected an existing "
+                         "folder)")
     if out.suffix == ".parquet":
         pyarrow_module()  # fail before any work
     return out
@@ -262,23 +298,3 @@ def checkpoint_path(out) -> pathlib.Path:
     """The HDF5 file a run into ``out`` commits its chunks to (``out`` itself, or the
     checkpoint of a CSV / Parquet output)."""
     return checkpoint_of(pathlib.Path(out))
-
-
-def check_params(params: dict, where: str | None = None) -> None:
-    """Refuse impossible mu / fmin / fmax / k (scalars, or per-grasp arrays naming the first
-    bad row) before anything is written. ``where``: the prefix of a per-grasp message."""
-    from jaxgrasp._params import PARAM_RULES
-
-    p = {k: np.asarray(v, np.float64) for k, v in params.items()}
-    for name, rule, what in PARAM_RULES:
-        ok = rule(p) & np.isfinite(p[name])
-        if np.all(ok):
-            continue
-        if p[name].ndim == 0:
-            extra = f" (fmin = {float(p['fmin']):g})" if name == "fmax" else ""
-            raise ValueError(f"{name}: expected {what}, got {float(p[name]):g}{extra}")
-        i = int(np.flatnonzero(~ok)[0])
-        raise ValueError(f"{where} {name!r}, row {i}: expected {what}, got "
-                         f"{float(p[name][i]):g}"
-                         + (f" (fmin = {float(p['fmin'][i]):g})" if name == "fmax" else "")
-                         + f" ({int(np.sum(~ok))} rows bad)")

@@ -9,15 +9,16 @@ import time
 
 import numpy as np
 
+from jaxgrasp._checks import n_devices
 from jaxgrasp._distributed import process_shard
 from jaxgrasp._io import atomic_path
 from jaxgrasp.scoring._files import (
     FORMAT, PART_NAME, RESULT_FIELDS, SUFFIXES, MergeError, OutputExistsError, ResumeError,
-    ScoreInterrupted, checkpoint_of, is_table, layout, output_path, part_attr, part_path,
-    pyarrow_module, write_csv, write_parquet,
+    ScoreInterrupted, checkpoint_of, is_table, layout, part_attr, part_path, pyarrow_module,
+    write_csv, write_parquet,
 )
 from jaxgrasp.scoring._run import (
-    job_of, open_results, score_chunks, status_counts, summary_of,
+    check_output, job_of, open_results, score_chunks, status_counts, summary_of,
 )
 
 def _finished(out, job) -> bool:
@@ -54,22 +55,20 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
       :func:`score`'s summary of the part, with ``part`` (its path), ``process_index``,
       ``process_count``; or ``already_complete`` True.
     """
-    out = output_path(out, method, chunk)
+    # an existing out (or checkpoint) without resume / overwrite is refused here
+    out = check_output(out, method, chunk, resume=resume, overwrite=overwrite)
+    n_devices(devices)
     job = job_of(db_path, method, h, convention, chunk, params, lam)
     chunks = process_shard(job.n_chunks, process_index, process_count)
     # a process beyond the last chunk gets no rows: start = stop = n
     rows = slice(min(job.n, chunks.start * job.chunk), min(job.n, chunks.stop * job.chunk))
     path = part_path(out, process_index, process_count)
-    if out.exists():
-        if not (resume or overwrite):
-            raise OutputExistsError(out)
-        if resume and not overwrite:
-            if _finished(out, job):
-                return {"grasps": rows.stop - rows.start, "chunks_scored": 0, "seconds": 0.0,
-                        "grasps_per_s": None, "already_complete": True}
-            raise ResumeError(f"out: {out} exists but is not the finished output of this run "
-                              "(other database, options, or an unfinished single-process "
-                              "run)")
+    if out.exists() and resume:
+        if _finished(out, job):
+            return {"grasps": rows.stop - rows.start, "chunks_scored": 0, "seconds": 0.0,
+                    "grasps_per_s": None, "already_complete": True}
+        raise ResumeError(f"out: {out} exists but is not the finished output of this run "
+                          "(other database, options, or an unfinished single-process run)")
     if path.exists() and not (resume or overwrite):
         raise OutputExistsError(path)
     part = dict(index=int(process_index), count=int(process_count), start=rows.start,
@@ -82,7 +81,7 @@ def score_part(db_path, out, *, process_index: int, process_count: int, method: 
     summary = {**summary_of(job, done, time.perf_counter() - t_start), "part": str(path),
                "process_index": int(process_index), "process_count": int(process_count)}
     if done.interrupted and not done.complete:
-        raise ScoreInterrupted(summary, out)
+        raise ScoreInterrupted(summary, path)
     return summary
 
 

@@ -5,16 +5,37 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import pathlib
+import sys
 import time
 
 import numpy as np
 
-from jaxgrasp._checks import check_h
-from jaxgrasp._params import DEFAULTS
+from jaxgrasp._checks import check_h, check_method, n_devices
+from jaxgrasp._params import DEFAULTS, check_param_rules
 from jaxgrasp.scoring._files import (
-    OutputExistsError, ResumeError, ScoreInterrupted, check_params, checkpoint_of,
-    create, is_table, output_path, part_attr, run_key, write_csv, write_parquet,
+    OutputExistsError, ResumeError, ScoreInterrupted, checkpoint_of, create, has_counts,
+    has_states, is_table, output_path, part_attr, run_key, write_csv, write_parquet,
 )
+from jaxgrasp.scoring._stop import InBackground, ctrl_c
+
+#: a database of fewer grasps than a chunk is scored in one chunk of the power of two at or
+#: above its size (at least this many grasps): the padding rows are computed like the real
+#: ones, so a full chunk for 3 grasps cost a full chunk's search on every run, and a few
+#: size classes keep the programs of small databases few (each compiled and stored once)
+SMALL_CHUNK = 8
+#: chunks a run must score for a steady rate: the first one compiles, and one later chunk
+#: is too little to call a rate steady
+STEADY_MIN_CHUNKS = 3
+
+
+def chunk_for(chunk: int, n: int) -> int:
+    """The grasps per chunk of a run over ``n`` grasps asked for ``chunk``: ``chunk``, or
+    for fewer grasps the power of two at or above ``n`` (at least :data:`SMALL_CHUNK`, at
+    most ``chunk``). The results do not depend on it: each grasp's result is its own."""
+    if n >= chunk:
+        return chunk
+    return min(chunk, max(SMALL_CHUNK, 1 << max(n - 1, 0).bit_length()))
+
 
 @dataclasses.dataclass(frozen=True)
 class _Job:
@@ -25,7 +46,7 @@ class _Job:
     method: str
     h: int
     convention: str
-    chunk: int
+    chunk: int  # chunk_for of the chunk asked for
     defaults: dict
     lam: bool
 
@@ -46,25 +67,44 @@ class _Job:
         return run_key(self.db_path, self.n, self.nc, self.method, self.h, self.convention,
                         self.chunk, self.defaults, self.lam)
 
+    @property
+    def label(self) -> str:
+        """The measure in words, as the demo names it."""
+        if self.method == "pcr":
+            return "PCR"
+        return f"PGR {self.method}" + (f" (h={self.h})" if self.method == "h2" else "")
+
+
+def checked_defaults(params) -> dict:
+    """mu / fmin / fmax / k of the run (``params`` over :data:`DEFAULTS`), checked."""
+    defaults = {**DEFAULTS, **(params or {})}
+    unknown = sorted(set(defaults) - set(DEFAULTS))
+    if unknown:
+        raise ValueError(f"params: expected names from {tuple(DEFAULTS)}, got {unknown[0]!r}")
+    check_param_rules(defaults)
+    return defaults
+
 
 def job_of(db_path, method, h, convention, chunk, params, lam) -> _Job:
-    import jaxgrasp
+    """Read the database and check what depends on it (the method's contact limit, h, the
+    stored per-grasp parameters)."""
     from jaxgrasp import db as dbmod
 
+    defaults = checked_defaults(params)
     data = dbmod.read(db_path)
-    if method == "exact" and data.nc > jaxgrasp.EXACT_NC_LIMIT:
-        raise ValueError(f"method: exact PGR of nc = {data.nc} padded contacts is too large "
-                         "here; use h1 or h2")
+    # no allow_large here: its message offers only the heuristics
+    check_method(method, data.nc, allow_large=None, others=("pcr",))
     if method == "h2":
         check_h(h, data.nc)
-    defaults = {**DEFAULTS, **(params or {})}
-    check_params(defaults)
     stored = data.params()
     if stored:
         # per-grasp values of the database, where it has them: row by row
         per = {k: np.broadcast_to(stored.get(k, defaults[k]), (data.n,)) for k in defaults}
-        check_params(per, where=f"{db_path}: dataset")
-    return _Job(str(db_path), data, method, h, convention, int(chunk), defaults, bool(lam))
+        check_param_rules(per, index="row", label=lambda name: (
+            f"{db_path}: dataset {name!r}" if name in stored else
+            f"{db_path}: {name} (not stored: {defaults[name]:g} for every row)"))
+    return _Job(str(db_path), data, method, h, convention, chunk_for(int(chunk), data.n),
+                defaults, bool(lam))
 
 
 def open_results(path, job, resume, rows, part=None):
@@ -84,135 +124,182 @@ def open_results(path, job, resume, rows, part=None):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Scored:
-    """What one call of :func:`score_chunks` did."""
+class _Chunk:
+    """One chunk scored, its results on the host."""
 
-    chunks: int
-    rows: int
-    complete: bool
-    status: np.ndarray  # (rows of the file,) -1 where not scored yet
-    seconds: np.ndarray  # (chunks,) of this call, in order
-    interrupted: bool = False  # stopped by Ctrl-C at a chunk boundary
+    index: int
+    lo: int  # the results file's rows lo .. hi - 1
+    hi: int
+    result: object  # QualityResult of numpy arrays: job.chunk rows, the padding last
+    mask: np.ndarray  # (job.chunk, nc) the real contacts
+    seconds: float  # from reading the grasps to the results on the host
 
 
-def score_chunks(path, job, *, start, devices, progress, desc) -> _Scored:
-    """Score the uncommitted chunks of results file ``path``, whose rows are the database
-    rows ``start, start + 1, ...`` in chunks of ``job.chunk`` (``start`` is a multiple of it
-    unless the file has no rows, so the chunks are those of one process scoring everything)."""
-    import h5py
+def _score_chunk(job, start, n, c, devices) -> _Chunk:
+    """Score chunk ``c`` of a results file of ``n`` rows, the database rows ``start + ...``."""
     import jax
     import jax.numpy as jnp
 
     import jaxgrasp
 
+    t0 = time.perf_counter()
     chunk, data = job.chunk, job.data
+    lo, hi = c * chunk, min(n, (c + 1) * chunk)
+    # padded with copies of the last row: one compiled program for every chunk
+    rows = start + np.arange(lo, lo + chunk).clip(max=hi - 1)
+    stored = data.params(rows)
+    params = jaxgrasp.QualityParams(**{
+        k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]), (chunk,))[:, None],
+                       jnp.float64) for k in DEFAULTS})
+    mask = data.mask[rows]
+    g, m = data.grasps(rows), jnp.asarray(mask)
+    if job.method == "pcr":
+        r = jaxgrasp.pcr(g, params, convention=job.convention, devices=devices, contact_mask=m)
+    else:
+        r = jaxgrasp.pgr(g, params, method=job.method, h=job.h, convention=job.convention,
+                         devices=devices, contact_mask=m)
+    r = jax.device_get(r)
+    return _Chunk(c, lo, hi, r, mask, time.perf_counter() - t0)
 
-    def score_chunk(g, p, m):
-        qp = jaxgrasp.QualityParams(**p)
-        if job.method == "pcr":
-            return jaxgrasp.pcr(g, qp, convention=job.convention, devices=devices,
-                                contact_mask=m)
-        return jaxgrasp.pgr(g, qp, method=job.method, h=job.h, convention=job.convention,
-                            devices=devices, contact_mask=m)
 
+def _commit(f, item: _Chunk, lam: bool) -> None:
+    """Write a chunk's rows, then (flushed) its flag: a chunk counts once its flag is set."""
+    r, lo, hi = item.result, item.lo, item.hi
+    m = hi - lo
+    status = r.status[:m]
+    f["value"][lo:hi] = r.value[:m]
+    f["status"][lo:hi] = status
+    # 0: a padded contact, or a row without states
+    f["states"][lo:hi] = np.where(item.mask[:m] & has_states(status)[:, None], r.states[:m], 0)
+    counted = has_counts(status)
+    f["n_configurations"][lo:hi] = np.where(counted, r.n_configurations[:m], 0)
+    f["n_solved"][lo:hi] = np.where(counted, r.n_solved[:m], 0)
+    if lam:
+        f["lam"][lo:hi] = r.lam[:m]
+    f["seconds"][item.index] = item.seconds
+    f.flush()
+    f["committed"][item.index] = True
+    f.flush()
+
+
+class _FirstChunk:
+    """Says on stderr what the first chunk compiles (or reads from the compilation cache),
+    and how long it took, as ``jaxgrasp demo`` does."""
+
+    def __init__(self, job, show: bool):
+        import jax
+
+        from jaxgrasp._cache import count_compilations
+
+        self._stack = contextlib.ExitStack()
+        self.show = show
+        if not show:
+            return
+        self._seen = self._stack.enter_context(count_compilations())
+        cached = (bool(jax.config.jax_compilation_cache_dir)
+                  and jax.config.jax_enable_compilation_cache)
+        print(f"{job.label} for chunks of {job.chunk} grasps, nc {job.nc} "
+              + ("(compiled on the first run only)" if cached else "(compiling)") + " ...",
+              end="", file=sys.stderr, flush=True)
+
+    def done(self, seconds: float) -> None:
+        if not self.show:
+            return
+        self._stack.close()
+        seen = self._seen
+        print(f" {seconds:.1f} s ({seen.compiled} programs compiled"
+              + (f", {seen.loaded} read from the compilation cache" if seen.loaded else "")
+              + ")", file=sys.stderr, flush=True)
+        self.show = False
+
+    def close(self) -> None:
+        if self.show:
+            print(file=sys.stderr, flush=True)  # end the line of an unfinished first chunk
+        self._stack.close()
+
+
+def _run_in_order(f, job, todo, stop, *, start, devices, progress, desc) -> None:
+    """Score and commit chunks ``todo`` in order, each computed on a background thread while
+    the previous one is written; after the first Ctrl-C, the chunk being scored is still
+    committed and no further one starts."""
+    n = f["value"].shape[0]
+    first = _FirstChunk(job, progress)
     bar = None
-    scored = rows_now = 0
+    try:
+        pending = InBackground(lambda: _score_chunk(job, start, n, todo[0], devices))
+        for k in range(len(todo)):
+            item = pending.result()
+            pending = None
+            if k + 1 < len(todo) and not stop.requested:
+                pending = InBackground(lambda c=todo[k + 1]: _score_chunk(job, start, n, c,
+                                                                          devices))
+            _commit(f, item, job.lam)
+            if k == 0:
+                first.done(item.seconds)
+                bar = _progress_bar(f, job, desc) if progress else None
+            elif bar is not None:
+                bar.update(item.hi - item.lo)
+            if pending is None:
+                break
+    finally:
+        first.close()
+        if bar is not None:
+            bar.close()
+
+
+def _progress_bar(f, job, desc):
+    """A bar of the file's rows from the committed ones on (its rate after the first chunk,
+    which compiles)."""
+    from tqdm import tqdm
+
+    n = f["value"].shape[0]
+    committed = np.flatnonzero(f["committed"][()])
+    done = int(sum(min(job.chunk, n - c * job.chunk) for c in committed))
+    return tqdm(total=n, initial=done, unit="grasp", dynamic_ncols=True, desc=desc)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Scored:
+    """What one call of :func:`score_chunks` did."""
+
+    chunk_rows: np.ndarray  # (chunks committed by this call,) their rows, in order
+    seconds: np.ndarray  # (chunks committed by this call,) their seconds, in order
+    complete: bool
+    status: np.ndarray  # (rows of the file,) -1 where not scored yet
+    interrupted: bool = False  # stopped by Ctrl-C
+
+    @property
+    def chunks(self) -> int:
+        return int(self.chunk_rows.shape[0])
+
+    @property
+    def rows(self) -> int:
+        return int(self.chunk_rows.sum())
+
+
+def score_chunks(path, job, *, start, devices, progress, desc) -> _Scored:
+    """Score the uncommitted chunks of results file ``path``, whose rows are the database
+    rows ``start, start + 1, ...`` in chunks of ``job.chunk`` (``start`` is a multiple of it
+    unless the file has no rows, so the chunks are those of one process scoring everything).
+
+    Ctrl-C (SIGINT): the first is answered at once, and the run stops once the chunk being
+    scored is committed; a second stops at once (that chunk dropped). The file stays whole
+    either way: its committed chunks are complete."""
+    import h5py
+
     with h5py.File(path, "r+") as f:
         n = f["value"].shape[0]
-        todo = np.flatnonzero(~f["committed"][()])
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=n, initial=n - min(n, sum(
-                min(chunk, n - c * chunk) for c in todo)), unit="grasp", dynamic_ncols=True,
-                desc=desc)
-        def dispatch(c):
-            """Start chunk c on the devices (JAX returns before the result is computed)."""
-            lo, hi = c * chunk, min(n, (c + 1) * chunk)
-            # pad with copies of the last row: one compiled program for every chunk
-            rows = start + np.arange(lo, lo + chunk).clip(max=hi - 1)
-            g = data.grasps(rows)
-            stored = data.params(rows)
-            p = {k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]),
-                                                (chunk,))[:, None], jnp.float64)
-                 for k in ("mu", "fmin", "fmax", "k")}
-            mask = data.mask[rows]
-            return c, lo, hi, mask, score_chunk(g, p, jnp.asarray(mask))
-
-        def commit(item, t0):
-            nonlocal scored, rows_now
-            c, lo, hi, mask, r = item
-            r = jax.device_get(r)
-            m = hi - lo
-            f["value"][lo:hi] = r.value[:m]
-            f["status"][lo:hi] = r.status[:m]
-            f["states"][lo:hi] = np.where(mask[:m], r.states[:m], 0)  # 0: padding
-            f["n_configurations"][lo:hi] = r.n_configurations[:m]
-            f["n_solved"][lo:hi] = r.n_solved[:m]
-            if job.lam:
-                f["lam"][lo:hi] = r.lam[:m]
-            f["seconds"][c] = time.perf_counter() - t0
-            f.flush()
-            f["committed"][c] = True  # only after the chunk's rows are on disk
-            f.flush()
-            scored += 1
-            rows_now += m
-            if bar is not None:
-                bar.update(m)
-
-        # the next chunk is read and started before the previous one is written, so that the
-        # host's work overlaps the devices'; chunks are still committed one by one, in order.
-        # Ctrl-C (SIGINT) stops after the chunk being committed: the chunk started meanwhile
-        # is dropped, the file stays whole, and a second Ctrl-C interrupts at once.
-        with _interrupt_at_chunk_boundary() as stop:
-            pending = None
-            t0 = time.perf_counter()
-            for c in todo:
-                item = dispatch(c)
-                if pending is not None:
-                    commit(pending, t0)
-                    t0 = time.perf_counter()
-                pending = item
-                if stop.requested:
-                    pending = None
-                    break
-            if pending is not None:
-                commit(pending, t0)
-        complete = bool(np.all(f["committed"][()]))
-        status = f["status"][()]
-        secs = f["seconds"][()][todo[:scored]]
-    if bar is not None:
-        bar.close()
-    return _Scored(scored, rows_now, complete, status, secs, stop.requested)
-
-
-class _Stop:
-    requested = False
-
-
-@contextlib.contextmanager
-def _interrupt_at_chunk_boundary():
-    """While the block runs, the first SIGINT only sets ``requested`` (the loop stops at the
-    next chunk boundary); the second one raises KeyboardInterrupt as usual. Outside the main
-    thread (no signal handlers there) Ctrl-C behaves as usual."""
-    import signal
-    import threading
-
-    stop = _Stop()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-
-    def on_sigint(signum, frame):
-        stop.requested = True
-        signal.signal(signal.SIGINT, previous)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield stop
-    finally:
-        if signal.getsignal(signal.SIGINT) is on_sigint:
-            signal.signal(signal.SIGINT, previous)
+        todo = [int(c) for c in np.flatnonzero(~f["committed"][()])]
+        with ctrl_c() as stop:
+            if todo:
+                _run_in_order(f, job, todo, stop, start=start, devices=devices,
+                              progress=progress, desc=desc)
+        committed = f["committed"][()]
+        scored = [c for c in todo if committed[c]]
+        chunk_rows = np.array([min(job.chunk, n - c * job.chunk) for c in scored], np.int64)
+        seconds = f["seconds"][()][scored]
+        return _Scored(chunk_rows, seconds, bool(np.all(committed)), f["status"][()],
+                       stop.requested)
 
 
 def status_counts(status) -> dict:
@@ -222,26 +309,43 @@ def status_counts(status) -> dict:
     return {Status(int(s)).name: int(np.sum(status == s)) for s in np.unique(status) if s >= 0}
 
 
+def steady_rate(done: _Scored) -> tuple[float | None, str | None]:
+    """Grasps per second of the chunks after this run's first (which compiles), from those
+    chunks' own rows and seconds; or None and the reason."""
+    if done.chunks < STEADY_MIN_CHUNKS:
+        return None, (f"{done.chunks} chunk{'s' if done.chunks != 1 else ''} scored in this "
+                      f"run; a steady rate needs {STEADY_MIN_CHUNKS} (the first one compiles)")
+    seconds = float(done.seconds[1:].sum())
+    if not seconds > 0:
+        return None, "the chunks after the first took no measurable time"
+    return float(done.chunk_rows[1:].sum()) / seconds, None
+
+
 def summary_of(job, done: _Scored, seconds) -> dict:
-    chunk = job.chunk
+    steady, why = steady_rate(done)
     return {"grasps": int(done.status.shape[0]), "scored_rows": int(np.sum(done.status >= 0)),
-            "chunks_scored": done.chunks, "complete": done.complete, "seconds": seconds,
+            "chunks_scored": done.chunks, "chunk": job.chunk, "complete": done.complete,
+            "seconds": seconds,
             # None where undefined: the summary is strict JSON
             "grasps_per_s": done.rows / seconds if done.chunks else None,
-            # after the first chunk of this run (which compiles the program)
-            "steady_grasps_per_s": (float((done.rows - min(chunk, done.rows))
-                                          / done.seconds[1:].sum())
-                                    if done.chunks > 1 and done.seconds[1:].sum() > 0
-                                    else None),
+            "steady_grasps_per_s": steady,
+            **({"steady_grasps_per_s_missing": why} if why else {}),
             "status": status_counts(done.status)}
 
 
 def check_output(out, method, chunk, *, resume: bool, overwrite: bool) -> pathlib.Path:
-    """Check what of a run's output needs no database, before anything starts: the method,
-    the chunk, the suffix, and that an existing ``out`` comes with resume or overwrite."""
+    """Check what of a run needs neither the database nor the devices, before anything
+    starts: the method, the chunk, the path (suffix, folder), resume and overwrite not both,
+    and that an existing ``out``, or the checkpoint of an unfinished run into a CSV /
+    Parquet ``out``, comes with resume or overwrite."""
+    if resume and overwrite:
+        raise ValueError("resume, overwrite: expected at most one (resume continues an "
+                         "earlier run, overwrite replaces its output)")
     out = output_path(out, method, chunk)
-    if out.exists() and not (resume or overwrite):
-        raise OutputExistsError(out)
+    if not (resume or overwrite):
+        for path in dict.fromkeys((out, checkpoint_of(out))):
+            if path.exists():
+                raise OutputExistsError(path, out)
     return out
 
 
@@ -252,39 +356,49 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
 
     Args:
       db_path: the database (:mod:`jaxgrasp.db` layout). out: ``.h5``, ``.csv`` or
-        ``.parquet`` path.
+        ``.parquet`` path, in an existing folder.
       method: "pcr", "exact", "h1" or "h2". h: attached contacts of H2.
       convention: "paper" or "syngrasp". chunk: grasps per chunk (one compiled program:
-        the last chunk is padded with copies).
-      resume: continue an interrupted run into ``out`` (same database and options).
-      overwrite: replace an existing ``out``.
+        the last chunk is padded with copies); a database of fewer grasps is one chunk of
+        :func:`chunk_for` grasps. The results do not depend on it.
+      resume: continue an interrupted run into ``out`` (same database and options): its
+        HDF5 file, or the checkpoint ``<out>.ckpt.h5`` of a CSV / Parquet ``out``.
+      overwrite: replace an existing ``out`` (and checkpoint). Not both.
       params: dict of mu / fmin / fmax / k defaults (per-grasp values of the database win).
       devices: local devices to use (default all). lam: also store the contact forces.
-      progress: show a progress bar (grasps/s, ETA) on stderr.
+      progress: say what the first chunk compiles, then show a progress bar (grasps/s, ETA)
+        on stderr.
 
     Returns:
-      A summary dict: grasps, rows scored (all runs), chunks scored now, complete, seconds,
-      grasps_per_s (this run, compilation included), steady_grasps_per_s (after this run's
-      first chunk), status counts.
+      A summary dict: grasps, rows scored (all runs), chunks scored now, chunk, complete,
+      seconds, grasps_per_s (this run, compilation included), steady_grasps_per_s (the
+      chunks after this run's first; None with ``steady_grasps_per_s_missing`` saying why
+      when fewer than :data:`STEADY_MIN_CHUNKS` ran), status counts; ``checkpoint`` for a
+      CSV / Parquet ``out``.
+
+    Raises:
+      OutputExistsError: ``out`` or its checkpoint exists without resume / overwrite.
+      ResumeError: resume of a file of another run. ScoreInterrupted: Ctrl-C (the
+        summary of what is committed).
     """
-    out = output_path(out, method, chunk)
+    out = check_output(out, method, chunk, resume=resume, overwrite=overwrite)
+    n_devices(devices)
     job = job_of(db_path, method, h, convention, chunk, params, lam)
-    table = is_table(out)
-    ckpt = checkpoint_of(out)
-    if out.exists() and not (resume or overwrite):
-        raise OutputExistsError(out)
-    if table and out.exists() and resume:
+    table, ckpt = is_table(out), checkpoint_of(out)
+    if table and resume and out.exists() and not ckpt.exists():
         return {"grasps": job.n, "chunks_scored": 0, "seconds": 0.0,
                 "grasps_per_s": None, "already_complete": True}
     open_results(ckpt, job, resume, slice(0, job.n))
     t_start = time.perf_counter()
     done = score_chunks(ckpt, job, start=0, devices=devices, progress=progress,
-                         desc=f"{method} {pathlib.Path(db_path).name}")
+                        desc=f"{method} {pathlib.Path(db_path).name}")
     seconds = time.perf_counter() - t_start
     if table and done.complete:
         (write_csv if out.suffix == ".csv" else write_parquet)(ckpt, out)
         ckpt.unlink()
     summary = summary_of(job, done, seconds)
+    if table:
+        summary["checkpoint"] = str(ckpt)
     if done.interrupted and not done.complete:
-        raise ScoreInterrupted(summary, out)
+        raise ScoreInterrupted(summary, ckpt)
     return summary
