@@ -26,7 +26,7 @@ from jaxgrasp import Status, hands
 jaxgrasp.setup()
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from run import machine, write_report  # noqa: E402
+from _report import machine, write_report  # noqa: E402
 
 
 def random_grasps(n, nc=4, nq=8, nz=3, seed=0):
@@ -100,7 +100,8 @@ def main(argv=None):
         rows.append(summarise(f"random nc={nc} PCR", r))
         _histogram(hist, r)
         gp = jax.tree_util.tree_map(lambda x: x[:args.pgr], gs)
-        for m in (("exact", "h1", "h2") if nc <= 6 else ("h1", "h2")):
+        # every method; the exact search (3^nc) only up to nc = 6
+        for m in (m for m in jaxgrasp.quality.METHODS if nc <= 6 or m != "exact"):
             res = [jaxgrasp.pgr(jax.tree_util.tree_map(lambda x: x[i:i + 64], gp), method=m)
                    for i in range(0, args.pgr, 64)]
             r = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *res)

@@ -3,7 +3,9 @@
 Two databases of the paradigmatic hand (``jaxgrasp example-db``): random grasps of 3 ... 6
 contacts and power grasps of 9 ... 15 contacts. Each (database, method) is scored by the
 ``jaxgrasp score`` command in a fresh process; the throughput is the summary's
-``steady_grasps_per_s`` (after the first chunk, which compiles the program). With
+``steady_grasps_per_s``: the rows of the chunks after the first (which compiles the program)
+over those chunks' own seconds, empty with the summary's reason (``steady_note``) where
+fewer than three chunks ran. With
 ``--baseline REF`` the same commands run side by side in the same run with the package of
 git revision REF (a temporary worktree), on a smaller database of the same layout (the old
 exact search is slow). The configurations solved per second (the results' ``n_solved``
@@ -31,6 +33,9 @@ import time
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))  # the results helpers (_report), also when imported
+
+from _report import new_results_folder, write  # noqa: E402
 
 DATABASES = {"random": (3, 6), "power": (9, 15)}
 # --quick (a smoke run): the smallest contact count of each database, and the programs
@@ -119,7 +124,7 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
                     db = dbs[size[tree]]
                     summary, wall, solved = score(root, db, tmp / "res.h5", method, timeout,
                                                   quick)
-                    # None (strict JSON) when one chunk gives no steady rate
+                    # None (strict JSON) when too few chunks give no steady rate
                     steady = summary["steady_grasps_per_s"]
                     steady = float("nan") if steady is None else steady
                     row = dict(database=f"{name} nc {nc_range[0]}-{nc_range[1]}", method=method,
@@ -131,7 +136,8 @@ def run(out, n, n_baseline, baseline, quick, timeout=1800):
                                # solved per grasp at the steady rate
                                solved_per_s=solved / summary["grasps"]
                                * steady,
-                               status=json.dumps(summary["status"]))
+                               status=json.dumps(summary["status"]),
+                               steady_note=summary.get("steady_grasps_per_s_missing", ""))
                     rows.append(row)
                     print(row, flush=True)
         ref_nc = 3 if quick else 12
@@ -157,12 +163,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.n_baseline = 600, 600
-    sys.path.insert(0, str(HERE))
-    import run as suite
-
-    args.out = suite.new_results_folder(args.out)
+    args.out = new_results_folder(args.out)
     rows, _ = run(args.out, args.n, args.n_baseline, args.baseline, args.quick)
-    suite.write(rows, args.out / "db_scoring")
+    write(rows, args.out / "db_scoring")
 
 
 if __name__ == "__main__":

@@ -21,10 +21,7 @@ side and extrapolated per configuration.
 from __future__ import annotations
 
 import argparse
-import csv
-import os
 import pathlib
-import platform
 import statistics
 import sys
 import time
@@ -39,23 +36,10 @@ import numpy as np  # noqa: E402
 
 import jaxgrasp  # noqa: E402
 from jaxgrasp import hands  # noqa: E402
+# the results helpers every script shares (syngrasp_basis.py imports them from here)
+from _report import machine, new_results_folder, write, write_report  # noqa: E402,F401
 
 jaxgrasp.setup()
-
-
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        cpu = platform.processor() or cpu
-    dev = jax.devices()[0]
-    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
-            f"Python {platform.python_version()}, JAX {jax.__version__}, device "
-            f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}")
 
 
 def peak_rss_gb() -> float:
@@ -111,7 +95,7 @@ def pgr_scaling(ncs, repeats, scipy_sample, out):
     for nc in ncs:
         g = hand.grasp(hands.reference_contacts(nc))
         row = dict(nc=nc, configurations=3**nc)
-        for method in ("exact", "h1", "h2"):
+        for method in jaxgrasp.quality.METHODS:
             reps = repeats if (method != "exact" or nc <= 12) else 1
             r, t, tc = timed(lambda m=method: jaxgrasp.pgr(g, method=m, convention="syngrasp"),
                              reps)
@@ -175,46 +159,6 @@ def pcr_throughput(nc, sizes, repeats, out):
     return rows
 
 
-def new_results_folder(out=None) -> pathlib.Path:
-    """``out`` (created if needed), or by default a new folder ``bench-<date>-<time>`` of the
-    working directory: a run never replaces results it was not told to replace."""
-    if out is None:
-        import time
-
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        out = pathlib.Path.cwd() / f"bench-{stamp}"
-        k = 1
-        while out.exists():
-            out, k = pathlib.Path.cwd() / f"bench-{stamp}-{k}", k + 1
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"results: {out}", flush=True)
-    return out
-
-
-def write_report(out, name, text):
-    """Write ``text`` to ``out/name`` (creating ``out``) and print it."""
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / name).write_text(text + "\n")
-    print(text)
-
-
-def write(rows, stem):
-    keys = list(rows[0].keys())
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(stem.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    lines = [f"Machine: {machine()}", "", "| " + " | ".join(keys) + " |",
-             "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
-    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
-
-
 def plot_scaling(rows, path):
     import matplotlib
 
@@ -223,7 +167,7 @@ def plot_scaling(rows, path):
 
     fig, ax = plt.subplots(figsize=(6, 4))
     nc = [r["nc"] for r in rows]
-    for m in ("exact", "h1", "h2"):
+    for m in jaxgrasp.quality.METHODS:
         ax.semilogy(nc, [r[f"{m}_s"] for r in rows], "o-", label=f"jaxgrasp {m}")
     if "scipy_exact_extrapolated_s" in rows[0]:
         ax.semilogy(nc, [r["scipy_exact_extrapolated_s"] for r in rows], "k--",

@@ -538,7 +538,9 @@ def report(rows, out, reps, seed, elapsed, variants=()):
 def _write_csv(scored, path):
     from jaxgrasp import mujoco as jgm
 
-    fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *MEASURES,
+    # nc is a measure too (MEASURES: its AUC), written once, after effort
+    measures = [m for m in MEASURES if m != "nc"]
+    fields = ["i", "hand", "shape", "size", "mass", "effort", "nc", *measures,
               *[f"{m}_status" for m in WITH_STATUS], "success", "weakest",
               *[f"force{d}" for d in jgm.DIRECTION_NAMES],
               *[f"torque{d}" for d in jgm.DIRECTION_NAMES], "unstable"]
@@ -550,7 +552,7 @@ def _write_csv(scored, path):
             w.writerow([r["i"], r["hand"], r.get("mesh") or r["shape"],
                         " ".join(f"{s:.4f}" for s in r["size"]), f"{r['mass']:.4f}",
                         f"{r['effort']:.3f}", r["nc"],
-                        *[f"{r[m]:.6g}" for m in MEASURES],
+                        *[f"{r[m]:.6g}" for m in measures],
                         *[r["status"].get(m, "") for m in WITH_STATUS], int(r["success"]),
                         f"{r['weakest']:.4g}", *[f"{x:.4g}" for x in r["force"]],
                         *[f"{x:.4g}" for x in r["torque"]], r["unstable"]])
