@@ -208,7 +208,7 @@ def claims(rows: list[dict], sigma_rows: list[dict] | None = None, rtol: float =
         out.append(dict(claim=claim, holds=holds, evidence=evidence))
 
     pcr = _values(rows, method="pcr")
-    pgr_methods = [m for m in ("exact", "h2", "h2-4", "h1") if any(r["method"] == m for r in rows)]
+    pgr_methods = [m for m in METHODS if m != "pcr" and any(r["method"] == m for r in rows)]
     # PGR >= PCR (every PGR method that contains the all-attached configuration: exact)
     ex = _values(rows, method="exact")
     pairs = [(k, ex[k], pcr[k]) for k in ex if k in pcr]
