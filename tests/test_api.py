@@ -93,6 +93,12 @@ def test_pgr_option_errors(ref_grasps, kwargs, match):
         (dict(fmin=-1.0), r"params\.fmin: expected a minimum normal force >= 0"),
         (dict(fmin=5.0, fmax=5.0), r"params\.fmax: expected a maximum force > fmin"),
         (dict(k=0.0), r"params\.k: expected a barrier margin > 0"),
+        # one rule for the measures and `jaxgrasp score`: non-finite values are refused, and
+        # an array's first bad entry is named
+        (dict(fmax=np.inf), r"^params\.fmax: expected a maximum force > fmin, got inf \(not "
+                            r"a finite number\) \(fmin = 1\)$"),
+        (dict(mu=np.array([0.8, 0.0, -1.0])), r"^params\.mu, index 1: expected a friction "
+                                              r"coefficient > 0, got 0 \(2 of 3 bad\)$"),
     ],
 )
 def test_param_errors(ref_grasps, params, match):
