@@ -86,6 +86,7 @@ def test_demo_options_are_checked_before_anything(args, words):
     assert err.getvalue() == f"jaxgrasp: error: {words}\n"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_demo_gives_no_states_for_an_infeasible_result(tmp_path):
     # a margin of 89 degrees fixes every contact of H1 sliding: one configuration, rank < 6
