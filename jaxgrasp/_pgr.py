@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxgrasp._batching import BLOCK
 from jaxgrasp._prepare import prepare, with_inverse_stiffness
 from jaxgrasp._result import QualityResult, doubted
 from jaxgrasp._search import (
@@ -26,6 +27,11 @@ from jaxgrasp._search import (
 )
 from jaxgrasp._sharding import per_device
 from jaxgrasp._states import DETACHED, SLIDING, decode_free
+
+
+#: a single grasp's search over at most this many chunks of candidates is short (see
+#: :func:`single_solve_chunk`; measured in docs/performance.md)
+SHORT_SEARCH = 16
 
 
 class Searched(NamedTuple):
@@ -73,6 +79,18 @@ def candidates(nc, table, free, mask) -> Candidates:
                       count=count)
 
 
+def single_solve_chunk(nc: int, table, chunk: int) -> int:
+    """Configurations per Newton batch of a single grasp's search (``SearchOptions``).
+
+    A short search (at most ``SHORT_SEARCH`` chunks of candidates: ``table``'s rows, or
+    3^nc) spends most of its rounds in the small first ones (``FIRST_ROUND``, doubling), so
+    it solves them in batches of ``BLOCK``; a long one solves each round's buffer whole
+    (one Newton pool per round: its tail of slow problems paid once per chunk).
+    """
+    n_candidates = table.shape[0] if table is not None else 3**nc
+    return min(BLOCK, chunk) if n_candidates <= SHORT_SEARCH * chunk else chunk
+
+
 def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
               n_active=None) -> Searched:
     """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
@@ -96,7 +114,8 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
     shared = (pre, bounds, params, free, mask, table)
     opts = SearchOptions(
         chunk=chunk, prune=prune,
-        solve_chunk=min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK),
+        solve_chunk=(single_solve_chunk(nc, table, chunk) if n == 1 else
+                     min(n * chunk, SOLVE_CHUNK if n_active is None else SUB_SOLVE_CHUNK)),
         n_active=n_active,
         # H2's dual bound needs a best value first: worth it only past the first round
         dual_bound=(prune and n_active is not None and table is not None

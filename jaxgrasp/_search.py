@@ -154,7 +154,8 @@ def search(pre: Prepared, bounds, params, candidates: Candidates, band, found: F
     ``opts.chunk`` indices per grasp (``FIRST_ROUND`` in its first round, twice as many in
     each next one, so that the best value found early prunes the rest). A round solves the
     buffers of all grasps together, compacted into Newton batches of ``opts.solve_chunk``
-    configurations (padding is solved only in the last one), then updates each grasp's best
+    configurations (padding is solved only in the last one; a single grasp's buffer is a
+    prefix, solved in batches of ``opts.solve_chunk`` too), then updates each grasp's best
     and refills its buffer. A grasp's search therefore depends on its own data only: the
     same candidates are solved, with the same result, as when it is searched alone.
     ``pre`` carries the per-state tables only when the batch has one grasp (shared by every
@@ -253,11 +254,7 @@ def search(pre: Prepared, bounds, params, candidates: Candidates, band, found: F
     def solve(idx, taken):
         """:func:`outputs` of the taken slots, each (n, chunk, ...)."""
         if n == 1:
-            states = jax.vmap(lambda i: gen(0, i))(jnp.where(taken[0], idx[0], 0))
-            pre0 = take(pre, 0)
-            states = jnp.where(taken[0][:, None], states, idle)
-            sol = solve_many(pre0, states, params)
-            return tuple(x[None] for x in outputs(sol, states))
+            return tuple(x[None] for x in solve_single(idx[0], taken[0]))
         size = n * chunk
         flat = taken.reshape(size)
         total = jnp.sum(flat)
@@ -285,6 +282,34 @@ def search(pre: Prepared, bounds, params, candidates: Candidates, band, found: F
         _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, body,
                                 (jnp.int64(0), out))
         return tuple(x.reshape((n, chunk) + x.shape[1:]) for x in out)
+
+    def solve_single(idx, taken):
+        """:func:`outputs` of the one grasp's taken slots (a prefix of ``idx``), each (chunk,
+        ...), solved in batches of ``solve_chunk``: a round costs the batches it fills, not
+        the whole buffer."""
+        pre0 = take(pre, 0)
+
+        def part(ids, ok):
+            states = jax.vmap(lambda i: gen(0, i))(jnp.where(ok, ids, 0))
+            states = jnp.where(ok[:, None], states, idle)
+            return outputs(solve_many(pre0, states, params), states)
+
+        if solve_chunk >= chunk:
+            return part(idx, taken)
+        total = jnp.sum(taken)
+        out = (jnp.zeros(chunk), jnp.zeros(chunk, bool), jnp.zeros(chunk, bool), jnp.zeros(chunk))
+        if dual:
+            out += (jnp.zeros((chunk, h, 3)),)
+
+        def body(c):
+            j, out = c
+            rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
+            ok = rows < total
+            dst = jnp.where(ok, rows, chunk)
+            new = part(idx[jnp.minimum(rows, chunk - 1)], ok)
+            return j + 1, tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
+
+        return lax.while_loop(lambda c: c[0] * solve_chunk < total, body, (jnp.int64(0), out))[1]
 
     def dual_terms(c, better, ij, lam):
         """Each grasp's ``(psi, offset)``, renewed from its new best where it improved in a
