@@ -95,8 +95,8 @@ def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
 
     def pgr_then_ctrl_c(*args, **kwargs):
         starts.append(1)
-        if len(starts) == 3:
-            signal.raise_signal(signal.SIGINT)
+        if len(starts) == 3:  # to the process, as a terminal's Ctrl-C (the chunks are
+            os.kill(os.getpid(), signal.SIGINT)  # scored on a thread of their own)
         return pgr(*args, **kwargs)
 
     pgr = jaxgrasp.pgr

@@ -16,7 +16,7 @@ from jaxgrasp.scoring._files import (
     OutputExistsError, ResumeError, ScoreInterrupted, checkpoint_of, create, has_counts,
     has_states, is_table, output_path, part_attr, run_key, write_csv, write_parquet,
 )
-from jaxgrasp.scoring._stop import InBackground, ctrl_c
+from jaxgrasp.scoring._stop import ctrl_c, in_background
 
 #: a database of fewer grasps than a chunk is scored in one chunk of the power of two at or
 #: above its size (at least this many grasps): the padding rows are computed like the real
@@ -124,25 +124,35 @@ def open_results(path, job, resume, rows, part=None):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Chunk:
-    """One chunk scored, its results on the host."""
+class _Inputs:
+    """One chunk's grasps, read from the database and padded to ``job.chunk`` rows."""
 
     index: int
     lo: int  # the results file's rows lo .. hi - 1
     hi: int
-    result: object  # QualityResult of numpy arrays: job.chunk rows, the padding last
+    grasps: object  # Grasp, batch (job.chunk,)
+    params: object  # QualityParams, (job.chunk, 1) leaves
     mask: np.ndarray  # (job.chunk, nc) the real contacts
-    seconds: float  # from reading the grasps to the results on the host
 
 
-def _score_chunk(job, start, n, c, devices) -> _Chunk:
-    """Score chunk ``c`` of a results file of ``n`` rows, the database rows ``start + ...``."""
-    import jax
+@dataclasses.dataclass(frozen=True)
+class _Chunk:
+    """One chunk scored, its results on the host."""
+
+    index: int
+    lo: int
+    hi: int
+    result: object  # QualityResult of numpy arrays: job.chunk rows, the padding last
+    mask: np.ndarray  # (job.chunk, nc)
+    seconds: float  # since the previous chunk's results (the first: since the start)
+
+
+def _chunk_inputs(job, start, n, c) -> _Inputs:
+    """Chunk ``c`` of a results file of ``n`` rows, the database rows ``start + ...``."""
     import jax.numpy as jnp
 
     import jaxgrasp
 
-    t0 = time.perf_counter()
     chunk, data = job.chunk, job.data
     lo, hi = c * chunk, min(n, (c + 1) * chunk)
     # padded with copies of the last row: one compiled program for every chunk
@@ -151,15 +161,42 @@ def _score_chunk(job, start, n, c, devices) -> _Chunk:
     params = jaxgrasp.QualityParams(**{
         k: jnp.asarray(np.broadcast_to(stored.get(k, job.defaults[k]), (chunk,))[:, None],
                        jnp.float64) for k in DEFAULTS})
-    mask = data.mask[rows]
-    g, m = data.grasps(rows), jnp.asarray(mask)
+    return _Inputs(c, lo, hi, data.grasps(rows), params, data.mask[rows])
+
+
+def _launch(job, x: _Inputs, devices):
+    """Start scoring a chunk (JAX returns before the results are computed)."""
+    import jax.numpy as jnp
+
+    import jaxgrasp
+
+    m = jnp.asarray(x.mask)
     if job.method == "pcr":
-        r = jaxgrasp.pcr(g, params, convention=job.convention, devices=devices, contact_mask=m)
-    else:
-        r = jaxgrasp.pgr(g, params, method=job.method, h=job.h, convention=job.convention,
-                         devices=devices, contact_mask=m)
-    r = jax.device_get(r)
-    return _Chunk(c, lo, hi, r, mask, time.perf_counter() - t0)
+        return jaxgrasp.pcr(x.grasps, x.params, convention=job.convention, devices=devices,
+                            contact_mask=m)
+    return jaxgrasp.pgr(x.grasps, x.params, method=job.method, h=job.h,
+                        convention=job.convention, devices=devices, contact_mask=m)
+
+
+def _scored_chunks(job, start, n, todo, devices, stop):
+    """Yield chunks ``todo`` scored, in order, each chunk's grasps read while the one before
+    computes; once ``stop.requested``, the chunk being scored is the last. Each chunk's
+    seconds run from the previous chunk's results to its own, so they add up to the run and
+    each holds its own chunk's search."""
+    import jax
+
+    t = time.perf_counter()
+    ready = _chunk_inputs(job, start, n, todo[0])
+    for k in range(len(todo)):
+        x, running = ready, _launch(job, ready, devices)
+        more = k + 1 < len(todo) and not stop.requested
+        ready = _chunk_inputs(job, start, n, todo[k + 1]) if more else None
+        r = jax.device_get(running)
+        now = time.perf_counter()
+        yield _Chunk(x.index, x.lo, x.hi, r, x.mask, now - t)
+        t = now
+        if ready is None or stop.requested:
+            return
 
 
 def _commit(f, item: _Chunk, lam: bool) -> None:
@@ -219,28 +256,21 @@ class _FirstChunk:
 
 
 def _run_in_order(f, job, todo, stop, *, start, devices, progress, desc) -> None:
-    """Score and commit chunks ``todo`` in order, each computed on a background thread while
-    the previous one is written; after the first Ctrl-C, the chunk being scored is still
-    committed and no further one starts."""
+    """Score chunks ``todo`` on a background thread and commit each here, in order, while
+    the next one computes (the main thread only waits and writes, so Ctrl-C is answered at
+    once)."""
     n = f["value"].shape[0]
     first = _FirstChunk(job, progress)
     bar = None
     try:
-        pending = InBackground(lambda: _score_chunk(job, start, n, todo[0], devices))
-        for k in range(len(todo)):
-            item = pending.result()
-            pending = None
-            if k + 1 < len(todo) and not stop.requested:
-                pending = InBackground(lambda c=todo[k + 1]: _score_chunk(job, start, n, c,
-                                                                          devices))
+        chunks = in_background(_scored_chunks(job, start, n, todo, devices, stop))
+        for k, item in enumerate(chunks):
             _commit(f, item, job.lam)
             if k == 0:
                 first.done(item.seconds)
                 bar = _progress_bar(f, job, desc) if progress else None
             elif bar is not None:
                 bar.update(item.hi - item.lo)
-            if pending is None:
-                break
     finally:
         first.close()
         if bar is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import queue
 import signal
 import sys
 import threading
@@ -31,7 +32,7 @@ def ctrl_c():
     """Yield a :class:`Stop` that SIGINT sets while the block runs.
 
     The first SIGINT sets ``requested`` and says so on stderr at once (the block's waits are
-    interruptible, :class:`InBackground`); the second sets ``now`` and raises
+    interruptible, :func:`in_background`); the second sets ``now`` and raises
     :class:`StopNow` where the block is, which this context swallows: the block ends, and the
     caller reads what it had finished. Later ones are ignored until the block has ended;
     then the previous handler is back. Outside the main thread (signal handlers run only
@@ -60,27 +61,29 @@ def ctrl_c():
         signal.signal(signal.SIGINT, previous)
 
 
-class InBackground:
-    """``fn()`` on a daemon thread: the caller waits for it in :meth:`result`, a wait that a
-    signal interrupts at once (its handler runs in the waiting main thread), and a run
-    abandoned after a second Ctrl-C does not keep the process alive."""
+def in_background(items):
+    """Yield the items of the iterable ``items``, produced on a daemon thread.
 
-    def __init__(self, fn):
-        self._done = threading.Event()
-        self._value = self._error = None
-        threading.Thread(target=self._run, args=(fn,), daemon=True).start()
+    The caller's waits for the next item are ones a signal interrupts at once (its handler
+    runs in the waiting main thread), and an iteration abandoned after a second Ctrl-C does
+    not keep the process alive. An exception of ``items`` is raised again in the caller.
+    """
+    out = queue.Queue()
 
-    def _run(self, fn):
+    def produce():
         try:
-            self._value = fn()
-        except BaseException as err:  # noqa: BLE001 - raised again by result()
-            self._error = err
+            for x in items:
+                out.put((True, x))
+        except BaseException as err:  # noqa: BLE001 - raised again by the caller
+            out.put((False, err))
         finally:
-            self._done.set()
+            out.put((None, None))
 
-    def result(self):
-        """``fn()``'s value, or its exception raised again."""
-        self._done.wait()
-        if self._error is not None:
-            raise self._error
-        return self._value
+    threading.Thread(target=produce, daemon=True).start()
+    while True:
+        ok, x = out.get()
+        if ok is None:
+            return
+        if not ok:
+            raise x
+        yield x
