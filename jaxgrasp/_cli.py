@@ -345,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="grasps per chunk (default 1024; a chunk of a PGR method is one work "
                          "queue of configurations; a database of fewer grasps is one chunk "
                          "of the power of two at or above its size, at least "
-                         f"{scoring.chunk_for(1024, 1)}; the results do not depend on it)")
+                         f"{scoring.chunk_for(1024, 1)}; each grasp's result is its own, "
+                         "to the rounding of the batch size's program)")
     sc.add_argument("--resume", action="store_true",
                     help="continue an interrupted run (Ctrl-C stops once the chunk being "
                          "scored is committed, a second Ctrl-C at once; exit 130): its .h5 "

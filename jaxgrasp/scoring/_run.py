@@ -31,7 +31,8 @@ STEADY_MIN_CHUNKS = 3
 def chunk_for(chunk: int, n: int) -> int:
     """The grasps per chunk of a run over ``n`` grasps asked for ``chunk``: ``chunk``, or
     for fewer grasps the power of two at or above ``n`` (at least :data:`SMALL_CHUNK`, at
-    most ``chunk``). The results do not depend on it: each grasp's result is its own."""
+    most ``chunk``). Each grasp's result is its own, whatever the chunk, to the last bits
+    (the programs of other batch sizes round differently)."""
     if n >= chunk:
         return chunk
     return min(chunk, max(SMALL_CHUNK, 1 << max(n - 1, 0).bit_length()))
@@ -390,7 +391,7 @@ def score(db_path, out, *, method: str = "exact", h: int = 3, convention: str = 
       method: "pcr", "exact", "h1" or "h2". h: attached contacts of H2.
       convention: "paper" or "syngrasp". chunk: grasps per chunk (one compiled program:
         the last chunk is padded with copies); a database of fewer grasps is one chunk of
-        :func:`chunk_for` grasps. The results do not depend on it.
+        :func:`chunk_for` grasps. Each grasp's result is its own, to the last bits.
       resume: continue an interrupted run into ``out`` (same database and options): its
         HDF5 file, or the checkpoint ``<out>.ckpt.h5`` of a CSV / Parquet ``out``.
       overwrite: replace an existing ``out`` (and checkpoint). Not both.
