@@ -91,6 +91,7 @@ def _cost_longdouble(pb, cols):
     return V
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("convention, states, q_model, q_check", CASES, ids=IDS)
 def test_no_polish_beats_the_certificate(grasp, convention, states, q_model, q_check):
     """In the force space the engine computed, CONVERGED means what it says: neither a

@@ -73,6 +73,7 @@ def test_start_is_off_the_apex_and_newton_converges(grasp):
     assert float(res.value) == pytest.approx(V_REF, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_h2_pgr_converges(grasp):
     """Every feasible H2 configuration (STATES among them) converges: none left in doubt."""
     p = jaxgrasp.pgr(grasp, method="h2", h=3)

@@ -40,8 +40,10 @@ def _one(g, i):
     return jax.tree_util.tree_map(lambda x: x[i:i + 1], g)
 
 
-@pytest.mark.parametrize("convention", ["paper", "syngrasp"])
-@pytest.mark.parametrize("method", ["exact", "h1", "h2"])
+# the fast tier keeps one method and convention; the others are slow (a program each)
+@pytest.mark.parametrize("convention", ["paper", pytest.param("syngrasp", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("method", ["exact", pytest.param("h1", marks=pytest.mark.slow),
+                                    pytest.param("h2", marks=pytest.mark.slow)])
 def test_each_grasp_of_a_batch_equals_the_grasp_alone(batch, method, convention):
     g, mask = batch
     params = jaxgrasp.QualityParams()

@@ -41,6 +41,9 @@ def test_quick_run_writes_finite_scores_and_labels(tmp_path, monkeypatch, capsys
     assert len(stored) == 24 and {s["hand"] for s in stored} == {"shadow", "ability",
                                                                  "schunk_svh"}
     with open(tmp_path / "sim_success.csv") as f:
+        header = next(csv.reader(f))
+    assert len(set(header)) == len(header), f"repeated columns in {header}"
+    with open(tmp_path / "sim_success.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows, "no grasp closed with two contacts"
     by_i = {s["i"]: s for s in stored}
