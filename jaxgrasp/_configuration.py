@@ -22,7 +22,7 @@ from jaxgrasp._newton import Problem, minimize_batch
 from jaxgrasp._params import QualityParams
 from jaxgrasp._prepare import Prepared, active_first, prepare, take_restricted
 from jaxgrasp._result import Solution, Status, single_result
-from jaxgrasp._sharding import per_device
+from jaxgrasp._sharding import per_device, placed
 from jaxgrasp._states import ATTACHED, DETACHED
 
 #: a configuration (of a prepared grasp that has ``Kinv``, without tables) whose force
@@ -184,10 +184,11 @@ def run_batched(grasp, params, states, convention, chunk: int, n_dev: int):
     """:func:`quality_batched` through the stored programs (``_cache.stored_program``),
     keyed by the chunk and device count that build its program for this batch: at most one
     device per grasp and at most one device's share of grasps per chunk. Equal programs then
-    have one key, and a single grasp's (one device) can be a stored one."""
+    have one key, and a single grasp's (one device) can be a stored one. Committed inputs
+    are put where the program runs (``_sharding.placed``)."""
     n = grasp.points.shape[0]
     n_dev = max(1, min(n_dev, n))
-    return stored_program(quality_batched, (grasp, params, states, convention),
+    return stored_program(quality_batched, placed((grasp, params, states, convention), n_dev),
                           chunk=max(1, min(chunk, -(-n // n_dev))), n_dev=n_dev)
 
 

@@ -8,6 +8,7 @@ every configuration of a grasp has the same array shapes.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -91,14 +92,17 @@ def decode_free(index, free, fixed_states):
     return jnp.where(free > 0, digit + 1, fixed_states).astype(jnp.int32)
 
 
+@functools.lru_cache(maxsize=64)
 def h2_configurations(nc: int, h: int) -> np.ndarray:
     """(C(nc, h), nc) configurations with h attached contacts and the rest detached.
 
-    Subsets in lexicographic order (MATLAB ``nchoosek`` order), as SynGrasp's H2.
+    Subsets in lexicographic order (MATLAB ``nchoosek`` order), as SynGrasp's H2. Built once
+    per (nc, h) and shared: the array is read-only.
     """
     rows = np.full((math.comb(nc, h), nc), DETACHED, dtype=np.int32)
     for r, subset in enumerate(itertools.combinations(range(nc), h)):
         rows[r, list(subset)] = ATTACHED
+    rows.setflags(write=False)
     return rows
 
 

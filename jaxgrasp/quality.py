@@ -7,14 +7,16 @@ restores the batch shape. docs/architecture.md follows a call through these stag
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp._cache import stored_program
 from jaxgrasp._checks import (
-    EXACT_NC_LIMIT, METHODS, check_chunk, check_eta, check_h, check_method, check_states,
-    checked_params, n_devices,
+    EXACT_NC_LIMIT, METHODS, check_chunk, check_eta, check_h, check_mask, check_method,
+    check_states, checked_params, n_devices,
 )
 from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
@@ -22,6 +24,7 @@ from jaxgrasp._params import QualityParams
 from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
 from jaxgrasp._prepare import all_attached, flatten, unflatten
 from jaxgrasp._result import QualityResult, SmoothResult
+from jaxgrasp._sharding import placed
 from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
 from jaxgrasp._states import DETACHED, convention_code, h1_free_contacts, h2_configurations
 
@@ -59,11 +62,11 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
       >>> round(float(r.value), 4), int(r.status)
       (24.7509, 0)
     """
-    params = checked_params(grasp, params, convention)
+    params = checked_params(grasp, _given(params), convention)
     chunk = check_chunk(chunk)
-    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
-    return unflatten(run_batched(flat, fparams, all_attached(mask), convention_code(convention),
-                                 chunk, n_devices(devices)), batch)
+    flat, fparams, batch, mask, attached = _flat(grasp, params, contact_mask)
+    return _unflatten(run_batched(flat, fparams, attached, convention_code(convention), chunk,
+                                  n_devices(devices)), batch)
 
 
 def pgr(
@@ -126,7 +129,7 @@ def pgr(
       >>> round(float(r.value), 4), r.states.tolist()
       (31.1311, [1, 1, 3, 1])
     """
-    params = checked_params(grasp, params, convention)
+    params = checked_params(grasp, _given(params), convention)
     nc = grasp.nc
     check_method(method, nc, allow_large=allow_large)  # METHODS, EXACT_NC_LIMIT: _checks
     if method == "h2":
@@ -134,39 +137,84 @@ def pgr(
     check_eta(eta_deg)
     chunk = check_chunk(chunk)
     n_dev = n_devices(devices)
-    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    flat, fparams, batch, mask, attached = _flat(grasp, params, contact_mask)
     n = flat.points.shape[0]
     code = convention_code(convention)
     if method == "h2":
         table = jnp.asarray(h2_configurations(nc, h))
         # each H2 candidate is solved on its h attached contacts (the others are detached)
-        found = stored_program(pgr_table, (flat, fparams, table, mask, code),
+        found = stored_program(pgr_table, placed((flat, fparams, table, mask, code), n_dev),
                                chunk=min(chunk, table.shape[0]), prune=bool(prune),
                                n_dev=n_dev, n_active=h if h < nc else None)
     else:
         if method == "exact":
             free = jnp.ones((n, nc), bool)
         else:
-            pcr_res = run_batched(flat, fparams, all_attached(mask), code, 1024, n_dev)
+            pcr_res = run_batched(flat, fparams, attached, code, 1024, n_dev)
             lam = pcr_res.lam.reshape(n, nc, 3)
             free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
                                                  float(eta_deg)))
-        found = stored_program(pgr_enumerate, (flat, fparams, free, mask, code),
+        found = stored_program(pgr_enumerate, placed((flat, fparams, free, mask, code), n_dev),
                                chunk=min(chunk, 3**nc),
                                prune=bool(prune), n_dev=n_dev)
     # the best configurations re-solved differentiably: the PCR's program (chunk and all)
-    res = run_batched(flat, fparams, _uncommitted(found.states), code, 1024, n_dev)
-    return unflatten(searched_result(res, found), batch)
+    found = _uncommitted(found)
+    res = run_batched(flat, fparams, found.states, code, 1024, n_dev)
+    return _pgr_result(res, found, batch)
 
 
 def _uncommitted(x):
-    """A program's output as a fresh input for the next program: the output may be sharded
-    over the devices (or committed to one); uncommitted, like the inputs of a direct call,
-    the next program is the one compiled for those (H1 shares the exact search's, PGR's
-    re-solve the PCR's). Traced values (under jit, grad, vmap) pass through."""
-    if isinstance(x, jax.core.Tracer):
-        return x
-    return jnp.asarray(jax.device_get(x))
+    """A program's outputs (a pytree) as fresh inputs for the next program: an output may be
+    sharded over the devices (or committed to one); uncommitted, like the inputs of a direct
+    call, the next program is the one compiled for those (H1 shares the exact search's,
+    PGR's re-solve the PCR's). Traced values (under jit, grad, vmap) pass through."""
+    def one(a):
+        return a if isinstance(a, jax.core.Tracer) else jnp.asarray(jax.device_get(a))
+
+    return jax.tree_util.tree_map(one, x)
+
+
+@functools.lru_cache(maxsize=1)
+def _default_params() -> QualityParams:
+    return QualityParams()
+
+
+def _given(params):
+    """``params``, or for None the default QualityParams, built once (once float64 is on;
+    before that ``checked_params`` says how to turn it on)."""
+    if params is None and jax.config.jax_enable_x64:
+        return _default_params()
+    return params
+
+
+def _flat(grasp: Grasp, params: QualityParams, contact_mask):
+    """``(grasp, params, batch shape, mask, all attached)``: ``_prepare.flatten`` and the
+    PCR's configuration (``all_attached``) as one compiled program, not a dispatch per
+    reshape and broadcast. The mask is checked first, outside the program (its errors are
+    the caller's, not a trace's)."""
+    if contact_mask is not None:
+        contact_mask = check_mask(contact_mask, grasp.batch_shape, grasp.nc)
+    flat, fparams, mask, attached = _flatten_program(grasp, params, contact_mask)
+    return flat, fparams, grasp.batch_shape, mask, attached
+
+
+@jax.jit
+def _flatten_program(grasp, params, contact_mask):
+    flat, fparams, _, mask = flatten(grasp, params, contact_mask)
+    return flat, fparams, mask, all_attached(mask)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _unflatten(res, batch):
+    """``_prepare.unflatten`` as one compiled program."""
+    return unflatten(res, batch)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _pgr_result(res, found, batch):
+    """The PGR's result (``_pgr.searched_result``) with the batch shape restored, one
+    compiled program."""
+    return unflatten(searched_result(res, found), batch)
 
 
 def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature,
@@ -203,7 +251,7 @@ def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature
       >>> round(float(r.max_value), 4), bool(r.max_value <= r.value)
       (31.1311, True)
     """
-    params = checked_params(grasp, params, convention)
+    params = checked_params(grasp, _given(params), convention)
     nc = grasp.nc
     if method == "exact":
         if nc > SMOOTH_NC_LIMIT and not allow_large:
@@ -219,12 +267,12 @@ def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature
     chunk = check_chunk(chunk)
     if not isinstance(temperature, jax.core.Tracer) and not np.all(np.asarray(temperature) > 0):
         raise ValueError(f"temperature: expected a positive value, got {temperature!r}")
-    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    flat, fparams, batch, mask, _ = _flat(grasp, params, contact_mask)
     n = flat.points.shape[0]
     T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), batch).reshape(n)
     res = smooth_batch(flat, fparams, jnp.asarray(table), T, convention_code(convention),
                        min(chunk, table.shape[0]), mask)
-    return unflatten(res, batch)
+    return _unflatten(res, batch)
 
 
 def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
@@ -250,15 +298,15 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
       >>> round(float(r.value), 4)
       31.1311
     """
-    params = checked_params(grasp, params, convention)
+    params = checked_params(grasp, _given(params), convention)
     states = check_states(states, grasp)
     chunk = check_chunk(chunk)
-    flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+    flat, fparams, batch, mask, _ = _flat(grasp, params, contact_mask)
     n = flat.points.shape[0]
     states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
     res = run_batched(flat, fparams, states, convention_code(convention), chunk,
                       n_devices(devices))
-    return unflatten(res, batch)
+    return _unflatten(res, batch)
 
 
 def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
@@ -283,7 +331,7 @@ def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",
       >>> rank, feasible
       (1, True)
     """
-    checked_params(grasp, QualityParams(), convention)
+    checked_params(grasp, _given(None), convention)
     if grasp.batch_shape:
         raise ValueError(f"grasp: expected an unbatched grasp, got batch shape {grasp.batch_shape}")
     states = check_states(states, grasp)
