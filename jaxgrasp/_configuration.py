@@ -9,6 +9,7 @@ refilled pool of Newton slots, then values, forces and statuses.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,7 @@ from jax import lax
 
 from jaxgrasp._batching import blocked_map, split, take, unsplit
 from jaxgrasp._cache import stored_program
-from jaxgrasp._forces import maps_back, maps_front
+from jaxgrasp._forces import PartialMaps, internal_force_maps, internal_force_system
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, minimize_batch
 from jaxgrasp._params import QualityParams
@@ -27,15 +28,26 @@ from jaxgrasp._states import ATTACHED, DETACHED
 
 #: a configuration (of a prepared grasp that has ``Kinv``, without tables) whose force
 #: components number at most this fraction of the hand's joints is solved in contact space
-#: (:func:`jaxgrasp._forces.maps_front`): a (3 nc)^2 system instead of the nq^2 joint
-#: system, for the price of the product ``W Kq^-1``, which pays when 3 nc is well below nq
-#: (docs/performance.md)
+#: (:func:`jaxgrasp._forces.internal_force_system`): a (3 nc)^2 system instead of the
+#: nq^2 joint system, for the price of the product ``W Kq^-1``, which pays when 3 nc is well
+#: below nq (docs/performance.md)
 CONTACT_SPACE_FRACTION = 0.5
 
 
-def setup_front(pre: Prepared, states, rank_rtol: float):
-    """:func:`setup` up to its linear system: ``(A, rhs, (front, B, nu))`` (see
-    :func:`jaxgrasp._forces.maps_front`)."""
+class ConfigurationSystem(NamedTuple):
+    """A configuration's linear system ``A X = rhs`` and what its Newton problem needs
+    besides the solution (:func:`configuration_system`)."""
+
+    A: jax.Array
+    rhs: jax.Array
+    maps: PartialMaps
+    B: jax.Array  # (nc, 3, 3) selection basis (world axis, component)
+    nu: jax.Array  # (nc, 3) normal direction in component coordinates
+
+
+def configuration_system(pre: Prepared, states, rank_rtol: float) -> ConfigurationSystem:
+    """:func:`setup` up to its linear system (see
+    :func:`jaxgrasp._forces.internal_force_system`)."""
     nc = states.shape[0]
     i = jnp.arange(nc)
     s = states - 1
@@ -46,17 +58,18 @@ def setup_front(pre: Prepared, states, rank_rtol: float):
         tables = jnp.einsum("is,isx->x", onehot, pre.tables)  # a matrix product under vmap
     contact = (pre.Kinv is not None and tables is None
                and 3 * nc <= CONTACT_SPACE_FRACTION * pre.Kq.shape[-1])
-    A, rhs, front = maps_front(pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask,
-                               tables, rank_rtol,
-                               contact_space=(pre.Kinv, pre.S) if contact else None)
-    return A, rhs, (front, B, nu)
+    A, rhs, maps = internal_force_system(
+        pre.G_blocks, pre.J_blocks, pre.Kq, pre.KqS, pre.w, B, kc, mask, tables, rank_rtol,
+        contact_space=(pre.Kinv, pre.S) if contact else None)
+    return ConfigurationSystem(A, rhs, maps, B, nu)
 
 
-def setup_back(pre: Prepared, states, front, XS, rank_rtol: float):
-    """:func:`setup` from the solution ``XS`` of :func:`setup_front`'s system:
+def configuration_problem(pre: Prepared, states, system: ConfigurationSystem, XS,
+                          rank_rtol: float):
+    """:func:`setup` from the solution ``XS`` of :func:`configuration_system`'s system:
     ``(problem, B, feasible)``."""
-    front, B, nu = front
-    f0, E, ycols, feasible = maps_back(front, XS, pre.J_blocks, B, rank_rtol)
+    B, nu = system.B, system.nu
+    f0, E, ycols, feasible = internal_force_maps(system.maps, XS, pre.J_blocks, B, rank_rtol)
     pb = Problem(f0=f0, E=E, ycols=ycols, nu=nu, active=states != DETACHED,
                  attached=states == ATTACHED, mu=pre.mu, fmin=pre.fmin, fmax=pre.fmax, k=pre.k)
     return pb, B, feasible & ~pre.standin
@@ -64,18 +77,19 @@ def setup_back(pre: Prepared, states, front, XS, rank_rtol: float):
 
 def setup(pre: Prepared, states, rank_rtol: float):
     """The Newton problem of configuration ``states`` (nc,) of a prepared grasp."""
-    A, rhs, front = setup_front(pre, states, rank_rtol)
-    return setup_back(pre, states, front, spd_solve_many(A, rhs), rank_rtol)
+    system = configuration_system(pre, states, rank_rtol)
+    return configuration_problem(pre, states, system, spd_solve_many(system.A, system.rhs),
+                                 rank_rtol)
 
 
 def setup_block(pre: Prepared, states, rank_rtol: float, pre_axis=None):
     """:func:`setup` of a block of configurations (n, nc), their systems solved together
     (batch-last elimination); ``pre_axis``: 0 when ``pre`` is batched too."""
-    A, rhs, front = jax.vmap(lambda p, st: setup_front(p, st, rank_rtol),
-                             in_axes=(pre_axis, 0))(pre, states)
-    XS = spd_solve_many_batched(A, rhs)
-    return jax.vmap(lambda p, st, c, x: setup_back(p, st, c, x, rank_rtol),
-                    in_axes=(pre_axis, 0, 0, 0))(pre, states, front, XS)
+    system = jax.vmap(lambda p, st: configuration_system(p, st, rank_rtol),
+                      in_axes=(pre_axis, 0))(pre, states)
+    XS = spd_solve_many_batched(system.A, system.rhs)
+    return jax.vmap(lambda p, st, c, x: configuration_problem(p, st, c, x, rank_rtol),
+                    in_axes=(pre_axis, 0, 0, 0))(pre, states, system, XS)
 
 
 def finalize(standin, invalid, pb: Problem, B, feasible, res) -> Solution:

@@ -104,9 +104,10 @@ def _pivoted_basis(M, tol_of):
     return jnp.stack(qs, 1) * keep[None, :], keep
 
 
-class Front(NamedTuple):
-    """What :func:`maps_back` needs of :func:`maps_front` besides the solution of its
-    system."""
+class PartialMaps(NamedTuple):
+    """The maps of a configuration as far as they are known before its linear system is
+    solved: what :func:`internal_force_maps` needs besides the solution
+    (:func:`internal_force_system`)."""
 
     sk: jax.Array  # (3 nc,) square roots of the components' stiffness
     n_comp: jax.Array  # force components in use
@@ -118,18 +119,18 @@ class Front(NamedTuple):
     contact: tuple | None  # (W Kq^-1, S) when solved in contact space
 
 
-def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
-               contact_space=None):
-    """The maps of a configuration up to its linear system: ``(A, rhs, front)``.
+def internal_force_system(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
+                          contact_space=None):
+    """The linear system of a configuration's internal-force maps: ``(A, rhs, partial)``.
 
     The maps need ``N = W X S`` with ``X S = (Kq + W^T W)^-1 Kq S``. In joint space ``A``
     (nq, nq) = ``Kq + W^T W`` and ``rhs`` = ``Kq S``, the solution is ``X S``. With
     ``contact_space = (Kq^-1, S)`` (worth it when the configuration has far fewer force
     components than the hand has joints, e.g. H2's sub-problems) Woodbury's identity gives
     ``W X S = (I + C)^-1 W S`` with ``C = W Kq^-1 W^T``: ``A`` (3 nc, 3 nc) = ``I + C``,
-    ``rhs`` = ``W S`` and the solution is ``N`` itself. :func:`maps_back` finishes the maps
-    from ``front`` (a :class:`Front`) and the solution. The two halves are split so that a block of
-    configurations can solve its systems together
+    ``rhs`` = ``W S`` and the solution is ``N`` itself. :func:`internal_force_maps` finishes
+    the maps from ``partial`` (a :class:`PartialMaps`) and the solution. The two halves are
+    split so that a block of configurations can solve its systems together
     (:func:`jaxgrasp._linalg.spd_solve_many_batched`).
 
     Args:
@@ -190,27 +191,29 @@ def maps_front(G_blocks, J_blocks, Kq, KqS, w, B, kc, mask, tables, rank_rtol,
     if contact_space is None:
         Uq = W.T @ W if tables is None else JKJ - P.T @ P  # W^T W
         Uq = 0.5 * (Uq + Uq.T)
-        return Uq + Kq, KqS, Front(sk, n_comp, Q, P, W, f0, feasible, None)
+        return Uq + Kq, KqS, PartialMaps(sk, n_comp, Q, P, W, f0, feasible, None)
     Kinv, S = contact_space
     WK = W @ Kinv  # (3nc, nq)
     C = WK @ W.T
     C = 0.5 * (C + C.T)
     return (jnp.eye(3 * nc, dtype=C.dtype) + C, W @ S,
-            Front(sk, n_comp, Q, P, W, f0, feasible, (WK, S)))
+            PartialMaps(sk, n_comp, Q, P, W, f0, feasible, (WK, S)))
 
 
-def maps_back(front: Front, X, J_blocks, B, rank_rtol):
-    """The maps of a configuration from :func:`maps_front`'s ``front`` and the solution X of
-    its system (``X S`` (nq, nz) in joint space, ``N`` (3 nc, nz) in contact space).
+class InternalForces(NamedTuple):
+    """A configuration's particular force and controllable internal forces."""
 
-    Returns:
-      f0: (3 nc,) particular reduced force ``-G_K^R w``.
-      E: (3 nc, nz) orthonormal basis of the controllable internal forces (reduced
-        coordinates), zero columns beyond its rank.
-      ycols: (nz,) bool, which columns of E are used.
-      feasible: bool scalar.
-    """
-    sk, n_comp, Q, P, W, f0, feasible, contact = front
+    f0: jax.Array  # (3 nc,) particular reduced force ``-G_K^R w``
+    E: jax.Array  # (3 nc, nz) orthonormal basis (reduced coordinates), zero beyond its rank
+    ycols: jax.Array  # (nz,) bool, which columns of E are used
+    feasible: jax.Array  # bool scalar: K^(1/2) G_C^T has rank 6
+
+
+def internal_force_maps(partial: PartialMaps, X, J_blocks, B, rank_rtol) -> InternalForces:
+    """The :class:`InternalForces` of a configuration from :func:`internal_force_system`'s
+    ``partial`` and the solution X of its system (``X S`` (nq, nz) in joint space, ``N``
+    (3 nc, nz) in contact space)."""
+    sk, n_comp, Q, P, W, f0, feasible, contact = partial
     nc = B.shape[0]
     nz = X.shape[1]
     # N = (I - Q Q^T) K^(1/2) J_C X S. Formed as a difference it cancels most of
@@ -236,4 +239,4 @@ def maps_back(front: Front, X, J_blocks, B, rank_rtol):
         M, lambda r1: jnp.maximum(rank_rtol * r1, NOISE_FACTOR * _EPS * bound))
     ycols = kept & (jnp.arange(nz) < dim_internal) & feasible
     E = jnp.where(ycols[None, :], Um, 0.0)
-    return f0, E, ycols, feasible
+    return InternalForces(f0, E, ycols, feasible)

@@ -19,11 +19,12 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxgrasp._batching import BLOCK
-from jaxgrasp._prepare import prepare, with_inverse_stiffness
+from jaxgrasp._params import QualityParams
+from jaxgrasp._prepare import Prepared, prepare, with_inverse_stiffness
 from jaxgrasp._result import QualityResult, doubted
 from jaxgrasp._search import (
-    BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Candidates, Found,
-    SearchOptions, bands, least_bounds, merge, search,
+    BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Band, Bounds, Candidates,
+    Found, SearchOptions, bands, least_bounds, merge, search,
 )
 from jaxgrasp._sharding import per_device
 from jaxgrasp._states import DETACHED, SLIDING, decode_free
@@ -91,6 +92,21 @@ def single_solve_chunk(nc: int, table, chunk: int) -> int:
     return min(BLOCK, chunk) if n_candidates <= SHORT_SEARCH * chunk else chunk
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SearchInputs:
+    """What every sweep of a batch's search reads (each device a whole copy): the prepared
+    grasps (leading axis n) and their :class:`jaxgrasp._search.Bounds`, the params, and
+    what :func:`candidates` makes the candidates of (``table`` None: 3^m over ``free``)."""
+
+    pre: Prepared
+    bounds: Bounds
+    params: QualityParams
+    free: jax.Array  # (n, nc)
+    mask: jax.Array  # (n, nc)
+    table: jax.Array | None  # (rows, nc)
+
+
 def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
               n_active=None) -> Searched:
     """Best configuration of each grasp of a batch, the candidates split over n_dev devices.
@@ -102,16 +118,7 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
     nc = grasp.points.shape[-2]
     n = grasp.points.shape[0]
     found = Found.nothing(n)
-
-    # what the sweeps share, once per grasp; the search is not differentiated (the gradient
-    # of PGR is that of its best configuration, the states held fixed: the re-solve's)
-    grasp, params = lax.stop_gradient((grasp, params))
-    # per-state tables pay off only when every candidate shares them (one grasp)
-    pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=n == 1))(grasp, params)
-    if n_active is not None and n > 1:
-        pre = with_inverse_stiffness(pre)
-    bounds = jax.vmap(least_bounds)(pre)
-    shared = (pre, bounds, params, free, mask, table)
+    inputs = search_inputs(grasp, params, convention, table, free, mask, n_active)
     opts = SearchOptions(
         chunk=chunk, prune=prune,
         solve_chunk=(single_solve_chunk(nc, table, chunk) if n == 1 else
@@ -120,36 +127,57 @@ def pgr_batch(grasp, params, convention, chunk, table, free, mask, prune, n_dev,
         # H2's dual bound needs a best value first: worth it only past the first round
         dual_bound=(prune and n_active is not None and table is not None
                     and table.shape[0] > FIRST_ROUND))
+    found = lax.fori_loop(0, N_BANDS, _band_step(inputs, opts, n_dev), found)
 
-    def sweep(b, found, d, n_parts, shared):
-        pre, bounds, params, free, mask, table = shared
-        cands = candidates(nc, table, free, mask)
-        edges = jax.vmap(lambda bd, c: bands(bd, c, BAND_MIN))(bounds, cands.count)
-        return search(pre, bounds, params, cands, (edges[:, b], edges[:, b + 1]), found, opts,
-                      d, n_parts)
-
-    if n_dev == 1:
-        def step(b, found):
-            return sweep(b, found, 0, 1, shared)
-    else:
-        sharded = per_device(lambda d, fd, b, sh: sweep(b, fd, d, n_dev, sh), n_dev,
-                             (True, False, False, False))
-
-        def step(b, found):
-            zero = jnp.zeros_like(found.n_solved)
-            fresh = found._replace(n_solved=zero, n_feas=zero, n_unconv=zero)
-            merged = jax.vmap(merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh, b, shared))
-            return merged._replace(n_solved=found.n_solved + merged.n_solved,
-                                   n_feas=found.n_feas + merged.n_feas,
-                                   n_unconv=found.n_unconv + merged.n_unconv)
-
-    found = lax.fori_loop(0, N_BANDS, step, found)
-
-    cands = candidates(nc, table, free, mask)
+    cands = candidates(mask.shape[-1], table, free, mask)
     best = jax.vmap(cands.gen)(jnp.arange(n), jnp.where(found.n_solved > 0, found.best_i, 0))
     return Searched(states=best, n_configurations=cands.count, n_solved=found.n_solved,
                     n_feasible=found.n_feas, n_unconverged=found.n_unconv,
                     in_doubt=found.unconv_ub >= found.best_v)
+
+
+def search_inputs(grasp, params, convention, table, free, mask, n_active) -> SearchInputs:
+    """The :class:`SearchInputs` of a batch of grasps, prepared once for all the sweeps."""
+    n = grasp.points.shape[0]
+    # the search is not differentiated (the gradient of PGR is that of its best
+    # configuration, the states held fixed: the re-solve's)
+    grasp, params = lax.stop_gradient((grasp, params))
+    # per-state tables pay off only when every candidate shares them (one grasp)
+    pre = jax.vmap(lambda g, p: prepare(g, p, convention, tables=n == 1))(grasp, params)
+    if n_active is not None and n > 1:
+        pre = with_inverse_stiffness(pre)
+    return SearchInputs(pre=pre, bounds=jax.vmap(least_bounds)(pre), params=params,
+                        free=free, mask=mask, table=table)
+
+
+def sweep_band(inputs: SearchInputs, opts: SearchOptions, b, found: Found, part,
+               n_parts: int) -> Found:
+    """``found`` after the sweep of band ``b`` over part ``part`` of ``n_parts`` of the
+    candidates (:func:`jaxgrasp._search.search`)."""
+    cands = candidates(inputs.mask.shape[-1], inputs.table, inputs.free, inputs.mask)
+    edges = jax.vmap(lambda bd, c: bands(bd, c, BAND_MIN))(inputs.bounds, cands.count)
+    return search(inputs.pre, inputs.bounds, inputs.params, cands,
+                  Band(edges[:, b], edges[:, b + 1]), found, opts, part, n_parts)
+
+
+def _band_step(inputs: SearchInputs, opts: SearchOptions, n_dev: int):
+    """The loop body over the bands, ``(b, found) -> found``: band b's sweep on ``n_dev``
+    devices, each searching its share and the devices' results merged (counts add up)."""
+    if n_dev == 1:
+        return lambda b, found: sweep_band(inputs, opts, b, found, 0, 1)
+    # everything the devices use is an argument (``per_device``)
+    sharded = per_device(lambda d, fd, b, sh: sweep_band(sh, opts, b, fd, d, n_dev), n_dev,
+                         (True, False, False, False))
+
+    def step(b, found):
+        zero = jnp.zeros_like(found.n_solved)
+        fresh = found._replace(n_solved=zero, n_feas=zero, n_unconv=zero)
+        merged = jax.vmap(merge, in_axes=1)(sharded(jnp.arange(n_dev), fresh, b, inputs))
+        return merged._replace(n_solved=found.n_solved + merged.n_solved,
+                               n_feas=found.n_feas + merged.n_feas,
+                               n_unconv=found.n_unconv + merged.n_unconv)
+
+    return step
 
 
 @functools.partial(jax.jit,

@@ -4,11 +4,18 @@ Each grasp screens its own candidates in index order (:func:`screen_bound`), the
 of all the grasps are solved together (:mod:`jaxgrasp._configuration`), and each grasp keeps
 its best (:class:`Found`). :func:`bands` cuts an exact search into sweeps of increasing
 bound, and :func:`merge` joins the results of the devices that share a sweep.
+
+One sweep (:func:`search`) is a loop over one typed state, the :class:`Queue`:
+:func:`init` fills each grasp's buffer with its first survivors, :func:`step` solves the
+buffers of all the grasps together, keeps each grasp's best and refills the buffers, and
+:func:`done` says that no buffer holds a candidate. What the rounds of a sweep share (the
+prepared grasps, their candidates, the band, the options) is its :class:`Sweep`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -19,8 +26,9 @@ from jaxgrasp._batching import take
 from jaxgrasp._configuration import solve_gathered, solve_many
 from jaxgrasp._cost import least_terms
 from jaxgrasp._dual import bound_of, dual_bound_terms, least_terms_point, multiplier
+from jaxgrasp._params import QualityParams
 from jaxgrasp._prepare import Prepared, active_first
-from jaxgrasp._result import upper_estimate
+from jaxgrasp._result import Solution, upper_estimate
 from jaxgrasp._states import ATTACHED, DETACHED, SLIDING
 
 #: configurations per compacted Newton batch when the candidates of several grasps share
@@ -91,22 +99,105 @@ class Candidates(NamedTuple):
     count: jax.Array
 
 
-class _Queue(NamedTuple):
-    """The state of :func:`search`'s rounds; the dual bound terms are None without it."""
+class Bounds(NamedTuple):
+    """Per contact, the least barrier terms of V attached and sliding, (..., nc) each
+    (:func:`least_bounds`): the terms of the screen's lower bound on V."""
+
+    attached: jax.Array
+    sliding: jax.Array
+
+
+class Band(NamedTuple):
+    """Each grasp's interval ``[lo, hi)`` of the V bound that a sweep searches, (n,) each."""
+
+    lo: jax.Array
+    hi: jax.Array
+
+
+class Buffers(NamedTuple):
+    """Each grasp's candidates for the next round (n grasps)."""
+
+    idx: jax.Array  # (n, chunk) their indices, the first ``count`` of each row in use
+    count: jax.Array  # (n,) how many
+    cursor: jax.Array  # (n,) where each grasp's screening goes on
+
+
+class DualTerms(NamedTuple):
+    """Each grasp's dual bound of its best so far (:func:`jaxgrasp._dual.bound_of`): ``psi``
+    (n, nc) and ``offset`` (n,) (-inf: no bound yet), and ``f`` (n, nc, 3), the minimisers
+    of its last multiplier's terms, where the next multiplier's Newton solves start."""
+
+    psi: jax.Array
+    offset: jax.Array
+    f: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Queue:
+    """The state of a sweep's rounds; ``dual`` is None without the dual bound."""
 
     found: Found
-    idx: jax.Array  # (n, chunk) each grasp's candidates for the next round
-    n: jax.Array  # (n,) how many of them
-    cursor: jax.Array  # (n,) where each grasp's screening goes on
-    rounds: jax.Array
-    psi: jax.Array | None
-    offset: jax.Array | None
-    f_dual: jax.Array | None
+    buffers: Buffers
+    rounds: jax.Array  # (n,) rounds so far (32 for a grasp that starts with a best value)
+    dual: DualTerms | None
 
 
-def least_bounds(pre: Prepared):
+class Solved(NamedTuple):
+    """What a round keeps of each solved candidate (leading axes (n, chunk))."""
+
+    value: jax.Array
+    feasible: jax.Array
+    good: jax.Array
+    upper: jax.Array  # the value it could still reach (:func:`upper_estimate`)
+    lam: jax.Array | None  # (..., h, 3) world forces of its attached contacts (dual bound)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """What the rounds of one :func:`search` share (built while tracing; not a pytree).
+
+    ``pre``, ``bounds``: the prepared grasps (leading axis n) and their :class:`Bounds`;
+    ``part`` of ``n_parts``: the candidates ``part + n_parts * j`` are this search's;
+    ``n_part`` (n,): how many of each grasp's; ``block``: candidates screened at once.
+    """
+
+    pre: Prepared
+    bounds: Bounds
+    params: QualityParams
+    candidates: Candidates
+    band: Band
+    opts: SearchOptions
+    part: jax.Array | int
+    n_parts: int
+    n_part: jax.Array
+    block: int
+    all_detached: jax.Array  # (nc,) the padding of a buffer: no force, nothing to solve
+    slots: jax.Array  # (chunk,) 0, 1, ...
+    grasps: jax.Array  # (n,) 0, 1, ...
+
+    @property
+    def n(self) -> int:
+        return self.candidates.span.shape[0]
+
+    @property
+    def adds(self) -> int:
+        """The most survivors a screened block adds."""
+        return min(self.block, self.opts.chunk)
+
+    @property
+    def dual(self) -> bool:
+        return self.opts.n_active is not None and self.opts.dual_bound
+
+    @property
+    def h(self) -> int:
+        """The attached contacts of a candidate whose forces a round keeps (1: none)."""
+        return self.opts.n_active if self.dual else 1
+
+
+def least_bounds(pre: Prepared) -> Bounds:
     """Per contact, the least barrier terms attached and sliding (see :func:`least_terms`)."""
-    return least_terms(pre.mu, pre.fmin, pre.fmax, pre.k)
+    return Bounds(*least_terms(pre.mu, pre.fmin, pre.fmax, pre.k))
 
 
 def screen_bound(states, least_att, least_sl):
@@ -118,7 +209,7 @@ def screen_bound(states, least_att, least_sl):
     return possible, lb / jnp.maximum(jnp.sum(att | sl), 1)
 
 
-def bands(bounds, count, block):
+def bands(bounds: Bounds, count, block):
     """Edges of the bound bands: evenly spaced between the least and the largest bound.
 
     ``bounds`` is :func:`least_bounds` of the grasp. A search of at most one block of
@@ -141,13 +232,13 @@ def merge(parts: Found) -> Found:
                  unconv_ub=jnp.max(parts.unconv_ub))
 
 
-def search(pre: Prepared, bounds, params, candidates: Candidates, band, found: Found,
-           opts: SearchOptions, part=0, n_parts: int = 1) -> Found:
+def search(pre: Prepared, bounds: Bounds, params, candidates: Candidates, band: Band,
+           found: Found, opts: SearchOptions, part=0, n_parts: int = 1) -> Found:
     """Search the candidates of a batch of grasps as one work queue.
 
-    The candidates whose V bound lies in ``band = (lo, hi)`` (each (n,)) are searched. Part
-    ``part`` of ``n_parts`` takes the indices ``part + n_parts * j``. Each grasp screens its
-    own candidates in index order: one with fewer than six force components is infeasible,
+    The candidates whose V bound lies in ``band`` are searched. Part ``part`` of
+    ``n_parts`` takes the indices ``part + n_parts * j``. Each grasp screens its own
+    candidates in index order: one with fewer than six force components is infeasible,
     one whose lower bound on V (:func:`screen_bound`) lies outside its band belongs to
     another sweep and, with ``opts.prune``, one whose bound exceeds the grasp's best V so far
     cannot be better; none of them is solved. The survivors fill a buffer of up to
@@ -172,209 +263,276 @@ def search(pre: Prepared, bounds, params, candidates: Candidates, band, found: F
     solves. The bands stay those of the screen's own bound, which does not change during the
     search, so that every candidate belongs to exactly one band.
     """
-    gen, span = candidates.gen, candidates.span
-    chunk, prune, solve_chunk = opts.chunk, opts.prune, opts.solve_chunk
-    n_active = opts.n_active
-    n = span.shape[0]
+    sw = sweep(pre, bounds, params, candidates, band, opts, part, n_parts)
+    queue = lax.while_loop(lambda q: ~done(q), functools.partial(step, sw), init(sw, found))
+    return queue.found
+
+
+def sweep(pre: Prepared, bounds: Bounds, params, candidates: Candidates, band: Band,
+          opts: SearchOptions, part, n_parts: int) -> Sweep:
+    """The :class:`Sweep` of :func:`search`'s arguments."""
+    n = candidates.span.shape[0]
     nc = pre.mu.shape[-1]
-    dual = n_active is not None and opts.dual_bound
     # the survivors taken do not depend on the screening block (always the first ones in
     # index order); a large block suits one long search, a small one many short searches
     # under vmap (each sorts its block)
-    block = 4 * chunk if n == 1 else min(4 * chunk, 4 * FIRST_ROUND)
-    adds = min(block, chunk)  # survivors a block can add
-    n_mine = (span - part + n_parts - 1) // n_parts
-    least_att, least_sl = bounds
-    idle = jnp.full((nc,), DETACHED, jnp.int32)  # padding: no force, nothing to solve
-    slots = jnp.arange(chunk)
-    grasps = jnp.arange(n)
+    block = 4 * opts.chunk if n == 1 else min(4 * opts.chunk, 4 * FIRST_ROUND)
+    n_part = (candidates.span - part + n_parts - 1) // n_parts
+    return Sweep(pre=pre, bounds=bounds, params=params, candidates=candidates, band=band,
+                 opts=opts, part=part, n_parts=n_parts, n_part=n_part, block=block,
+                 all_detached=jnp.full((nc,), DETACHED, jnp.int32),
+                 slots=jnp.arange(opts.chunk), grasps=jnp.arange(n))
 
-    def v_limit(best_v):
-        return jnp.where(best_v > 0, 1.0 / jnp.where(best_v > 0, best_v, 1.0),
-                         jnp.inf) if prune else jnp.full_like(best_v, jnp.inf)
 
-    def screen(g, i, psi, offset):
-        """Whether candidate i of grasp g can be feasible, its V bound (which places it in
-        a band) and the V bound it is pruned by (with the dual bound, the larger)."""
-        states = gen(g, i)
-        possible, lb = screen_bound(states, least_att[g], least_sl[g])
-        if not dual:
-            return possible, lb, lb
-        att = states == ATTACHED
-        return possible, lb, jnp.maximum(lb, jnp.where(jnp.sum(att) == n_active,
-                                                       bound_of(att, psi, offset), -jnp.inf))
-
-    def fill_one(g, cursor, limit, quota, psi, offset):
-        """Grasp g's next ``quota`` (<= chunk) survivors from ``cursor`` on: (indices, how
-        many, cursor); ``psi, offset``: its dual bound terms."""
-        lo, hi = band[0][g], band[1][g]
-
-        def cond(f):
-            # stop when full, past the end, or when the whole band is bounded above the best
-            return (f[1] < quota) & (f[2] < n_mine[g]) & (lo <= limit)
-
-        def body(f):
-            buf, k_in, cur = f
-            pos = cur + jnp.arange(block, dtype=jnp.int64)
-            valid = pos < n_mine[g]
-            idx = part + n_parts * jnp.where(valid, pos, 0)
-            possible, lb, lb_prune = jax.vmap(lambda i: screen(g, i, psi, offset))(idx)
-            keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb_prune > limit)
-            order = jnp.argsort(~keep, stable=True)[:adds]
-            k = jnp.sum(keep)
-            room = quota - k_in
-            put = slots[:adds] < jnp.minimum(k, room)
-            buf = buf.at[jnp.where(put, k_in + slots[:adds], chunk)].set(idx[order],
-                                                                          mode="drop")
-            cur = jnp.where(k > room, pos[order[jnp.maximum(room - 1, 0)]] + 1, cur + block)
-            return buf, k_in + jnp.minimum(k, room), cur
-
-        return lax.while_loop(cond, body, (jnp.zeros(chunk, jnp.int64), jnp.int64(0), cursor))
-
-    fill = jax.vmap(fill_one)
-
-    def quota(rounds):
-        # first rounds small, so that a good best value prunes the later ones early
-        return jnp.minimum(jnp.int64(chunk),
-                           FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
-
-    h = n_active if dual else 1
-
-    def outputs(sol, states):
-        """(value, feasible, good, upper estimate) and, with the dual bound, the (m, h, 3)
-        world forces of the attached contacts (H2's contacts, in index order)."""
-        out = (sol.value, sol.feasible, sol.good, upper_estimate(sol))
-        if not dual:
-            return out
-        lam = sol.lam.reshape(states.shape[0], -1, 3)
-        if lam.shape[1] != h:  # solved on all its contacts: take the attached ones
-            lam = jnp.take_along_axis(lam, active_first(states, h)[:, :, None], axis=1)
-        return out + (lam,)
-
-    def solve(idx, taken):
-        """:func:`outputs` of the taken slots, each (n, chunk, ...)."""
-        if n == 1:
-            return tuple(x[None] for x in solve_single(idx[0], taken[0]))
-        size = n * chunk
-        flat = taken.reshape(size)
-        total = jnp.sum(flat)
-        # the taken slots, dense and in order (slot positions into the (n, chunk) buffers)
-        pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
-        dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
-        flat_idx = idx.reshape(size)
-        out = (jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool), jnp.zeros(size))
-        if dual:
-            out += (jnp.zeros((size, h, 3)),)
-
-        def body(c):
-            j, out = c
-            rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
-            ok = rows < total
-            src = dense[jnp.minimum(rows, size - 1)]
-            g = src // chunk
-            states = jnp.where(ok[:, None], jax.vmap(gen)(g, flat_idx[src]), idle)
-            sol = solve_gathered(pre, g, states, params, n_active)
-            dst = jnp.where(ok, src, size)
-            out = tuple(o.at[dst].set(x, mode="drop")
-                        for o, x in zip(out, outputs(sol, states)))
-            return j + 1, out
-
-        _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, body,
-                                (jnp.int64(0), out))
-        return tuple(x.reshape((n, chunk) + x.shape[1:]) for x in out)
-
-    def solve_single(idx, taken):
-        """:func:`outputs` of the one grasp's taken slots (a prefix of ``idx``), each (chunk,
-        ...), solved in batches of ``solve_chunk``: a round costs the batches it fills, not
-        the whole buffer."""
-        pre0 = take(pre, 0)
-
-        def part(ids, ok):
-            states = jax.vmap(lambda i: gen(0, i))(jnp.where(ok, ids, 0))
-            states = jnp.where(ok[:, None], states, idle)
-            return outputs(solve_many(pre0, states, params), states)
-
-        if solve_chunk >= chunk:
-            return part(idx, taken)
-        total = jnp.sum(taken)
-        out = (jnp.zeros(chunk), jnp.zeros(chunk, bool), jnp.zeros(chunk, bool), jnp.zeros(chunk))
-        if dual:
-            out += (jnp.zeros((chunk, h, 3)),)
-
-        def body(c):
-            j, out = c
-            rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
-            ok = rows < total
-            dst = jnp.where(ok, rows, chunk)
-            new = part(idx[jnp.minimum(rows, chunk - 1)], ok)
-            return j + 1, tuple(o.at[dst].set(x, mode="drop") for o, x in zip(out, new))
-
-        return lax.while_loop(lambda c: c[0] * solve_chunk < total, body, (jnp.int64(0), out))[1]
-
-    def dual_terms(c, better, ij, lam):
-        """Each grasp's ``(psi, offset)``, renewed from its new best where it improved in a
-        round that leaves candidates to screen."""
-        renew = better & (c.cursor < n_mine)
-
-        def update(_):
-            sub = active_first(jax.vmap(gen)(grasps, ij), h)  # (n, h) its contacts
-            at = (grasps[:, None], sub)
-            Gs = jnp.moveaxis(pre.G_blocks[grasps[:, None], :, sub], 2, 1)
-            nu = jax.vmap(multiplier)(Gs, lam, pre.normals[at], pre.mu[at], pre.fmin[at],
-                                      pre.fmax[at], pre.k[at])
-            # warm started from the minimisers of the grasp's previous multiplier
-            def terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, f0):
-                return dual_bound_terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, h, f0)
-
-            psi, offset, f_new = jax.vmap(terms)(pre.G_blocks, pre.normals, pre.w, pre.mu,
-                                                 pre.fmin, pre.fmax, pre.k, nu, c.f_dual)
-            return (jnp.where(renew[:, None], psi, c.psi),
-                    jnp.where(renew, offset, c.offset),
-                    jnp.where(renew[:, None, None], f_new, c.f_dual))
-
-        return lax.cond(jnp.any(renew), update,
-                        lambda _: (c.psi, c.offset, c.f_dual), None)
-
-    def cond(c):
-        return jnp.any(c.n > 0)
-
-    def body(c):
-        idx, nb, f = c.idx, c.n, c.found
-        taken = slots[None, :] < nb[:, None]
-        value, feasible, good, upper, *lam = solve(idx, taken)
-        v = jnp.where(taken, value, -jnp.inf)
-        j = jnp.argmax(v, axis=1)  # the first of each grasp's best: the lowest index
-        vj, ij = v[grasps, j], idx[grasps, j]
-        better = (nb > 0) & ((vj > f.best_v) | ((vj == f.best_v) & (ij < f.best_i)))
-        unconv = taken & feasible & ~good
-        best_v = jnp.where(better, vj, f.best_v)
-        rounds = c.rounds + 1
-        psi = offset = f_dual = None
-        if dual:
-            psi, offset, f_dual = dual_terms(c, better & (vj > 0), ij, lam[0][grasps, j])
-        nxt, n_nxt, cursor = fill(grasps, c.cursor, v_limit(best_v), quota(rounds), psi,
-                                  offset)
-        found = Found(
-            best_v=best_v, best_i=jnp.where(better, ij, f.best_i),
-            n_solved=f.n_solved + nb,
-            n_feas=f.n_feas + jnp.sum(taken & feasible, axis=1),
-            n_unconv=f.n_unconv + jnp.sum(unconv, axis=1),
-            unconv_ub=jnp.maximum(f.unconv_ub,
-                                  jnp.max(jnp.where(unconv, upper, -jnp.inf), axis=1)))
-        return _Queue(found=found, idx=nxt, n=n_nxt, cursor=cursor, rounds=rounds, psi=psi,
-                      offset=offset, f_dual=f_dual)
-
+def init(sw: Sweep, found: Found) -> Queue:
+    """The queue before the first round: each grasp's first survivors, from ``found`` on."""
     # rounds start small only while a grasp has no best value yet
     rounds = jnp.where(found.best_v > 0, 32, 0).astype(jnp.int64)
-    psi = offset = f_dual = None
-    if dual:
+    dual = None
+    if sw.dual:
         # no dual bound yet: -inf (the screen's own bound alone); the first multiplier's
         # Newton solves start at the point of the least terms
+        n, nc = sw.n, sw.pre.mu.shape[-1]
         psi, offset = jnp.zeros((n, nc)), jnp.full((n,), -jnp.inf)
-        f_dual = jax.vmap(least_terms_point)(pre.normals, pre.fmin, pre.fmax)
-    idx, nb, cursor = fill(grasps, jnp.zeros(n, jnp.int64), v_limit(found.best_v),
-                           quota(rounds), psi, offset)
-    out = lax.while_loop(cond, body, _Queue(found=found, idx=idx, n=nb, cursor=cursor,
-                                            rounds=rounds, psi=psi, offset=offset,
-                                            f_dual=f_dual))
-    return out.found
+        pre = sw.pre
+        dual = DualTerms(psi, offset, jax.vmap(least_terms_point)(pre.normals, pre.fmin,
+                                                                   pre.fmax))
+    buffers = _fill(sw, jnp.zeros(sw.n, jnp.int64), _prune_limit(sw, found.best_v),
+                    _quota(sw, rounds), dual)
+    return Queue(found=found, buffers=buffers, rounds=rounds, dual=dual)
+
+
+def done(queue: Queue):
+    """Whether the search is over: no grasp has a candidate left in its buffer."""
+    return ~jnp.any(queue.buffers.count > 0)
+
+
+def step(sw: Sweep, queue: Queue) -> Queue:
+    """One round: solve every grasp's buffer, keep each grasp's best, refill the buffers."""
+    idx, nb, f = queue.buffers.idx, queue.buffers.count, queue.found
+    grasps = sw.grasps
+    taken = sw.slots[None, :] < nb[:, None]
+    out = _solve(sw, idx, taken)
+    v = jnp.where(taken, out.value, -jnp.inf)
+    j = jnp.argmax(v, axis=1)  # the first of each grasp's best: the lowest index
+    vj, ij = v[grasps, j], idx[grasps, j]
+    better = (nb > 0) & ((vj > f.best_v) | ((vj == f.best_v) & (ij < f.best_i)))
+    unconv = taken & out.feasible & ~out.good
+    best_v = jnp.where(better, vj, f.best_v)
+    rounds = queue.rounds + 1
+    dual = None
+    if sw.dual:
+        dual = _renew_dual(sw, queue, better & (vj > 0), ij, out.lam[grasps, j])
+    buffers = _fill(sw, queue.buffers.cursor, _prune_limit(sw, best_v), _quota(sw, rounds),
+                    dual)
+    found = Found(
+        best_v=best_v, best_i=jnp.where(better, ij, f.best_i),
+        n_solved=f.n_solved + nb,
+        n_feas=f.n_feas + jnp.sum(taken & out.feasible, axis=1),
+        n_unconv=f.n_unconv + jnp.sum(unconv, axis=1),
+        unconv_ub=jnp.maximum(f.unconv_ub,
+                              jnp.max(jnp.where(unconv, out.upper, -jnp.inf), axis=1)))
+    return Queue(found=found, buffers=buffers, rounds=rounds, dual=dual)
+
+
+def _prune_limit(sw: Sweep, best_v):
+    """The V bound above which a grasp's candidates cannot beat its best (inf: no pruning)."""
+    if not sw.opts.prune:
+        return jnp.full_like(best_v, jnp.inf)
+    return jnp.where(best_v > 0, 1.0 / jnp.where(best_v > 0, best_v, 1.0), jnp.inf)
+
+
+def _quota(sw: Sweep, rounds):
+    """The candidates a grasp adds to its next round: first rounds small, so that a good
+    best value prunes the later ones early."""
+    return jnp.minimum(jnp.int64(sw.opts.chunk),
+                       FIRST_ROUND * jnp.int64(2) ** jnp.minimum(rounds, 32))
+
+
+def _screen(sw: Sweep, g, i, psi, offset):
+    """Whether candidate i of grasp g can be feasible, its V bound (which places it in a
+    band) and the V bound it is pruned by (with the dual bound, the larger)."""
+    states = sw.candidates.gen(g, i)
+    possible, lb = screen_bound(states, sw.bounds.attached[g], sw.bounds.sliding[g])
+    if not sw.dual:
+        return possible, lb, lb
+    att = states == ATTACHED
+    return possible, lb, jnp.maximum(lb, jnp.where(jnp.sum(att) == sw.opts.n_active,
+                                                   bound_of(att, psi, offset), -jnp.inf))
+
+
+class _Filling(NamedTuple):
+    """One grasp's buffer while it is filled."""
+
+    idx: jax.Array  # (chunk,)
+    count: jax.Array
+    cursor: jax.Array
+
+
+def _fill(sw: Sweep, cursor, limit, quota, dual: DualTerms | None) -> Buffers:
+    """Each grasp's next ``quota`` (<= chunk) survivors from its ``cursor`` on, screened
+    against its prune ``limit`` (and its ``dual`` bound terms)."""
+    psi, offset = (None, None) if dual is None else (dual.psi, dual.offset)
+    filled = jax.vmap(functools.partial(_fill_one, sw))(sw.grasps, cursor, limit, quota, psi,
+                                                         offset)
+    return Buffers(*filled)
+
+
+def _fill_one(sw: Sweep, g, cursor, limit, quota, psi, offset) -> _Filling:
+    """Grasp g's buffer (unbatched): screened a block at a time until it is full, its
+    candidates are all screened, or its whole band is bounded above its best."""
+    lo, hi = sw.band.lo[g], sw.band.hi[g]
+
+    def more(f: _Filling):
+        return (f.count < quota) & (f.cursor < sw.n_part[g]) & (lo <= limit)
+
+    def screen_block(f: _Filling) -> _Filling:
+        return _screen_block(sw, g, f, lo, hi, limit, quota, psi, offset)
+
+    return lax.while_loop(more, screen_block,
+                          _Filling(jnp.zeros(sw.opts.chunk, jnp.int64), jnp.int64(0), cursor))
+
+
+def _screen_block(sw: Sweep, g, f: _Filling, lo, hi, limit, quota, psi, offset) -> _Filling:
+    """``f`` with the survivors of the next ``block`` candidates of grasp g added, up to
+    ``quota``; the cursor stops after the last one taken when the buffer is full."""
+    chunk, adds = sw.opts.chunk, sw.adds
+    pos = f.cursor + jnp.arange(sw.block, dtype=jnp.int64)
+    valid = pos < sw.n_part[g]
+    idx = sw.part + sw.n_parts * jnp.where(valid, pos, 0)
+    possible, lb, lb_prune = jax.vmap(lambda i: _screen(sw, g, i, psi, offset))(idx)
+    keep = valid & possible & (lb >= lo) & (lb < hi) & ~(lb_prune > limit)
+    order = jnp.argsort(~keep, stable=True)[:adds]
+    k = jnp.sum(keep)
+    room = quota - f.count
+    put = sw.slots[:adds] < jnp.minimum(k, room)
+    buf = f.idx.at[jnp.where(put, f.count + sw.slots[:adds], chunk)].set(idx[order],
+                                                                          mode="drop")
+    cursor = jnp.where(k > room, pos[order[jnp.maximum(room - 1, 0)]] + 1,
+                       f.cursor + sw.block)
+    return _Filling(buf, f.count + jnp.minimum(k, room), cursor)
+
+
+def _outputs(sw: Sweep, sol: Solution, states) -> Solved:
+    """What a round keeps of the solved ``states`` (m, nc); with the dual bound, the
+    (m, h, 3) world forces of the attached contacts (H2's contacts, in index order)."""
+    upper = upper_estimate(sol)
+    lam = None
+    if sw.dual:
+        lam = sol.lam.reshape(states.shape[0], -1, 3)
+        if lam.shape[1] != sw.h:  # solved on all its contacts: take the attached ones
+            lam = jnp.take_along_axis(lam, active_first(states, sw.h)[:, :, None], axis=1)
+    return Solved(sol.value, sol.feasible, sol.good, upper, lam)
+
+
+def _solve(sw: Sweep, idx, taken) -> Solved:
+    """The :class:`Solved` of the ``taken`` slots (n, chunk) of the buffers ``idx``."""
+    if sw.n == 1:
+        return _solve_alone(sw, idx, taken)
+    return _solve_compacted(sw, idx, taken)
+
+
+def _solve_alone(sw: Sweep, idx, taken) -> Solved:
+    """:func:`_solve` of one grasp, on its state tables: its buffer in one batch, or, when
+    ``solve_chunk`` is smaller than the buffer, its taken slots (a prefix) in batches of
+    ``solve_chunk``: a round then costs the batches it fills, not the whole buffer."""
+    pre0 = take(sw.pre, 0)
+    if sw.opts.solve_chunk >= sw.opts.chunk:
+        out = _solve_slots(sw, pre0, idx[0], taken[0])
+    else:
+        out = _solve_prefix(sw, pre0, idx[0], taken[0])
+    return jax.tree_util.tree_map(lambda x: x[None], out)
+
+
+def _solve_slots(sw: Sweep, pre0: Prepared, ids, ok) -> Solved:
+    """:func:`_outputs` of one grasp's candidates ``ids`` where ``ok`` (the others solved
+    all detached)."""
+    gen = sw.candidates.gen
+    states = jax.vmap(lambda i: gen(0, i))(jnp.where(ok, ids, 0))
+    states = jnp.where(ok[:, None], states, sw.all_detached)
+    return _outputs(sw, solve_many(pre0, states, sw.params), states)
+
+
+def _solve_prefix(sw: Sweep, pre0: Prepared, idx, taken) -> Solved:
+    """:func:`_solve_alone` in Newton batches of ``solve_chunk``: the taken slots of the
+    one buffer ``idx`` (chunk,), a prefix, padding only in the last batch."""
+    chunk, solve_chunk = sw.opts.chunk, sw.opts.solve_chunk
+    total = jnp.sum(taken)
+    out = Solved(jnp.zeros(chunk), jnp.zeros(chunk, bool), jnp.zeros(chunk, bool),
+                 jnp.zeros(chunk), jnp.zeros((chunk, sw.h, 3)) if sw.dual else None)
+
+    def solve_batch(c):
+        j, out = c
+        rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
+        ok = rows < total
+        dst = jnp.where(ok, rows, chunk)
+        new = _solve_slots(sw, pre0, idx[jnp.minimum(rows, chunk - 1)], ok)
+        return j + 1, jax.tree_util.tree_map(lambda o, x: o.at[dst].set(x, mode="drop"),
+                                             out, new)
+
+    _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, solve_batch,
+                            (jnp.int64(0), out))
+    return out
+
+
+def _solve_compacted(sw: Sweep, idx, taken) -> Solved:
+    """:func:`_solve` of several grasps: the taken slots of all the buffers, dense and in
+    order, in Newton batches of ``solve_chunk`` (padding only in the last one)."""
+    chunk, solve_chunk = sw.opts.chunk, sw.opts.solve_chunk
+    size = sw.n * chunk
+    flat = taken.reshape(size)
+    total = jnp.sum(flat)
+    # the taken slots, dense and in order (slot positions into the (n, chunk) buffers)
+    pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
+    dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
+    flat_idx = idx.reshape(size)
+    out = Solved(jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool),
+                 jnp.zeros(size), jnp.zeros((size, sw.h, 3)) if sw.dual else None)
+
+    def solve_batch(c):
+        j, out = c
+        rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
+        ok = rows < total
+        src = dense[jnp.minimum(rows, size - 1)]
+        g = src // chunk
+        states = jnp.where(ok[:, None], jax.vmap(sw.candidates.gen)(g, flat_idx[src]),
+                           sw.all_detached)
+        sol = solve_gathered(sw.pre, g, states, sw.params, sw.opts.n_active)
+        dst = jnp.where(ok, src, size)
+        out = jax.tree_util.tree_map(lambda o, x: o.at[dst].set(x, mode="drop"), out,
+                                     _outputs(sw, sol, states))
+        return j + 1, out
+
+    _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, solve_batch,
+                            (jnp.int64(0), out))
+    return jax.tree_util.tree_map(lambda x: x.reshape((sw.n, chunk) + x.shape[1:]), out)
+
+
+def _renew_dual(sw: Sweep, queue: Queue, better, ij, lam) -> DualTerms:
+    """Each grasp's :class:`DualTerms`, renewed from its new best (candidate ``ij``, its
+    attached forces ``lam`` (n, h, 3)) where it improved (``better``) in a round that leaves
+    candidates to screen."""
+    renew = better & (queue.buffers.cursor < sw.n_part)
+    old = queue.dual
+    return lax.cond(jnp.any(renew), lambda _: _dual_of_best(sw, old, renew, ij, lam),
+                    lambda _: old, None)
+
+
+def _dual_of_best(sw: Sweep, old: DualTerms, renew, ij, lam) -> DualTerms:
+    """:func:`_renew_dual`'s new terms: the multiplier of each grasp's best and its dual
+    bound terms, warm started from the minimisers of its previous multiplier."""
+    pre, h, grasps = sw.pre, sw.h, sw.grasps
+    sub = active_first(jax.vmap(sw.candidates.gen)(grasps, ij), h)  # (n, h) its contacts
+    at = (grasps[:, None], sub)
+    Gs = jnp.moveaxis(pre.G_blocks[grasps[:, None], :, sub], 2, 1)
+    nu = jax.vmap(multiplier)(Gs, lam, pre.normals[at], pre.mu[at], pre.fmin[at],
+                              pre.fmax[at], pre.k[at])
+
+    def terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, f0):
+        return dual_bound_terms(G_blocks, normals, w, mu, fmin, fmax, k, nu, h, f0)
+
+    psi, offset, f_new = jax.vmap(terms)(pre.G_blocks, pre.normals, pre.w, pre.mu,
+                                         pre.fmin, pre.fmax, pre.k, nu, old.f)
+    return DualTerms(jnp.where(renew[:, None], psi, old.psi),
+                     jnp.where(renew, offset, old.offset),
+                     jnp.where(renew[:, None, None], f_new, old.f))
