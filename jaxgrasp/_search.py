@@ -453,13 +453,18 @@ def _solve_slots(sw: Sweep, pre0: Prepared, ids, ok) -> Solved:
     return _outputs(sw, solve_many(pre0, states, sw.params), states)
 
 
+def _no_solutions(sw: Sweep, size: int) -> Solved:
+    """A :class:`Solved` of ``size`` slots, nothing solved yet (zeros)."""
+    return Solved(jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool),
+                  jnp.zeros(size), jnp.zeros((size, sw.h, 3)) if sw.dual else None)
+
+
 def _solve_prefix(sw: Sweep, pre0: Prepared, idx, taken) -> Solved:
     """:func:`_solve_alone` in Newton batches of ``solve_chunk``: the taken slots of the
     one buffer ``idx`` (chunk,), a prefix, padding only in the last batch."""
     chunk, solve_chunk = sw.opts.chunk, sw.opts.solve_chunk
     total = jnp.sum(taken)
-    out = Solved(jnp.zeros(chunk), jnp.zeros(chunk, bool), jnp.zeros(chunk, bool),
-                 jnp.zeros(chunk), jnp.zeros((chunk, sw.h, 3)) if sw.dual else None)
+    out = _no_solutions(sw, chunk)
 
     def solve_batch(c):
         j, out = c
@@ -486,8 +491,7 @@ def _solve_compacted(sw: Sweep, idx, taken) -> Solved:
     pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
     dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
     flat_idx = idx.reshape(size)
-    out = Solved(jnp.zeros(size), jnp.zeros(size, bool), jnp.zeros(size, bool),
-                 jnp.zeros(size), jnp.zeros((size, sw.h, 3)) if sw.dual else None)
+    out = _no_solutions(sw, size)
 
     def solve_batch(c):
         j, out = c
