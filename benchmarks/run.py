@@ -3,6 +3,8 @@
 Usage (from the repository root):
 
     python benchmarks/run.py            # the suite, nc = 3 ... 15 (about 20 min on 2 cores)
+    python benchmarks/run.py --compare REV [--rounds 2]   # the latency figures of git
+                                        # revision REV and of the working tree side by side
     python benchmarks/run.py --quick    # a smoke run at tiny sizes (not measurements: it
                                         # reads the compilation cache)
     python benchmarks/run.py --nc 12 15 --only pgr_scaling --out /tmp/bench   # a part
@@ -16,11 +18,21 @@ each time is the median of --repeats runs. The SciPy baseline is SynGrasp's algo
 (per-configuration Nelder-Mead, TolX = TolFun = 1e-3, y0 = 0.5) on the same model, timed on
 a sample of --scipy-sample random configurations (the median of --repeats timings) side by
 side and extrapolated per configuration.
+
+``--compare REV`` runs nothing of the above: it unpacks revision REV into a temporary folder
+(nothing is written into the repository) and times, in separate processes alternating old
+and new for ``--rounds`` rounds, batched PCR nc = 15 (20,000 grasps), H2 nc = 15 one grasp
+and exact nc = 12 (syngrasp convention) with the compilation cache off, ``jaxgrasp demo``
+first and second run with a fresh cache, and ``jaxgrasp score`` of a 200-grasp example
+database; it prints a markdown table of old, new and new / old (medians; see
+benchmarks/compare.py). Run it before a change that may affect speed is submitted, on an
+otherwise idle machine (about 6 minutes per round on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import statistics
 import sys
@@ -39,6 +51,8 @@ from jaxgrasp import hands  # noqa: E402
 # the results helpers every script shares (syngrasp_basis.py imports them from here)
 from _report import machine, new_results_folder, write, write_report  # noqa: E402,F401
 
+# the environment as the user gave it, for the processes of --compare (setup adds XLA_FLAGS)
+_USER_ENV = dict(os.environ)
 jaxgrasp.setup()
 
 
@@ -215,7 +229,21 @@ def main(argv=None):
     ap.add_argument("--baseline", default=None,
                     help="db_scoring: also score with the package of this git revision, side "
                          "by side")
+    ap.add_argument("--compare", metavar="REV", default=None,
+                    help="instead of the suite: the latency figures of git revision REV and "
+                         "of the working tree side by side (benchmarks/compare.py)")
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="--compare: rounds, old and new alternating (default 2)")
     args = ap.parse_args(argv)
+    if args.compare is not None:
+        import compare
+
+        text = compare.compare(args.compare, args.rounds, base_env=_USER_ENV)
+        if args.out is not None:
+            write_report(args.out, "compare.md", f"Machine: {machine()}\n\n{text}")
+        else:
+            print(text)
+        return
     args.out = new_results_folder(args.out)
     if args.quick:
         ncs, sizes, args.repeats, args.scipy_sample = args.nc or [3, 4], [1, 16], 1, 3

@@ -189,13 +189,17 @@ def _given(params):
 
 def _flat(grasp: Grasp, params: QualityParams, contact_mask):
     """``(grasp, params, batch shape, mask, all attached)``: ``_prepare.flatten`` and the
-    PCR's configuration (``all_attached``) as one compiled program, not a dispatch per
-    reshape and broadcast. The mask is checked first, outside the program (its errors are
-    the caller's, not a trace's)."""
+    PCR's configuration (``all_attached``). For one grasp they are one compiled program, not
+    a dispatch per reshape and broadcast; a batch's are not (a program's outputs are new
+    arrays: 20,000 grasps' copies cost more than the dispatches). The mask is checked
+    first, outside the program (its errors are the caller's, not a trace's)."""
+    if grasp.batch_shape:
+        flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
+        return flat, fparams, batch, mask, all_attached(mask)
     if contact_mask is not None:
-        contact_mask = check_mask(contact_mask, grasp.batch_shape, grasp.nc)
+        contact_mask = check_mask(contact_mask, (), grasp.nc)
     flat, fparams, mask, attached = _flatten_program(grasp, params, contact_mask)
-    return flat, fparams, grasp.batch_shape, mask, attached
+    return flat, fparams, (), mask, attached
 
 
 @jax.jit
