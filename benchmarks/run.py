@@ -26,7 +26,7 @@ and exact nc = 12 (syngrasp convention) with the compilation cache off, ``jaxgra
 first and second run with a fresh cache, and ``jaxgrasp score`` of a 200-grasp example
 database; it prints a markdown table of old, new and new / old (medians; see
 benchmarks/compare.py). Run it before a change that may affect speed is submitted, on an
-otherwise idle machine (about 6 minutes per round on 2 cores).
+otherwise idle machine (two rounds took 17 and 25 minutes on 2 cores with other jobs running).
 """
 
 from __future__ import annotations
