@@ -21,10 +21,10 @@ from jaxgrasp._forces import PartialMaps, internal_force_maps, internal_force_sy
 from jaxgrasp._linalg import spd_solve_many, spd_solve_many_batched
 from jaxgrasp._newton import Problem, minimize_batch
 from jaxgrasp._params import QualityParams
-from jaxgrasp._prepare import Prepared, active_first, prepare, take_restricted
+from jaxgrasp._prepare import Prepared, prepare, take_restricted
 from jaxgrasp._result import Solution, Status, single_result
 from jaxgrasp._sharding import per_device, placed
-from jaxgrasp._states import ATTACHED, DETACHED
+from jaxgrasp._states import ATTACHED, DETACHED, active_first
 
 #: a configuration (of a prepared grasp that has ``Kinv``, without tables) whose force
 #: components number at most this fraction of the hand's joints is solved in contact space

@@ -21,8 +21,6 @@ from jaxgrasp._grasp import PAD_NORMAL, Grasp, contact_frames, grasp_matrix
 from jaxgrasp._linalg import spd_solve_many_batched
 from jaxgrasp._params import QualityParams
 from jaxgrasp._states import selection_bases
-# re-exported for the modules that still import them from here (they belong to _states)
-from jaxgrasp._states import active_first, all_attached  # noqa: F401
 from jaxgrasp._validate import ENGINE_RTOL
 
 

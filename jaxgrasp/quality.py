@@ -22,11 +22,13 @@ from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
 from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
-from jaxgrasp._prepare import all_attached, flatten, unflatten
+from jaxgrasp._prepare import flatten, unflatten
 from jaxgrasp._result import QualityResult, SmoothResult
 from jaxgrasp._sharding import placed
 from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
-from jaxgrasp._states import DETACHED, convention_code, h1_free_contacts, h2_configurations
+from jaxgrasp._states import (
+    DETACHED, all_attached, convention_code, h1_free_contacts, h2_configurations,
+)
 
 __all__ = ["EXACT_NC_LIMIT", "METHODS", "SMOOTH_NC_LIMIT", "configuration_quality",
            "internal_force_basis", "pcr", "pgr", "pgr_smooth"]

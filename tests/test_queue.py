@@ -86,7 +86,7 @@ def test_configurations_alone_and_in_a_batch_agree(batch):
 
 def test_active_first_equals_the_stable_sort():
     """H2's sub-problems take each configuration's non-detached contacts first."""
-    from jaxgrasp._prepare import active_first
+    from jaxgrasp._states import active_first
 
     rng = np.random.default_rng(1)
     for nc in (1, 2, 5, 15):
