@@ -27,9 +27,9 @@ from jaxgrasp._configuration import solve_gathered, solve_many
 from jaxgrasp._cost import least_terms
 from jaxgrasp._dual import bound_of, dual_bound_terms, least_terms_point, multiplier
 from jaxgrasp._params import QualityParams
-from jaxgrasp._prepare import Prepared, active_first
+from jaxgrasp._prepare import Prepared
 from jaxgrasp._result import Solution, upper_estimate
-from jaxgrasp._states import ATTACHED, DETACHED, SLIDING
+from jaxgrasp._states import ATTACHED, DETACHED, SLIDING, active_first
 
 #: configurations per compacted Newton batch when the candidates of several grasps share
 #: one queue (as the chunk of a single grasp's search)
@@ -459,31 +459,40 @@ def _no_solutions(sw: Sweep, size: int) -> Solved:
                   jnp.zeros(size), jnp.zeros((size, sw.h, 3)) if sw.dual else None)
 
 
-def _solve_prefix(sw: Sweep, pre0: Prepared, idx, taken) -> Solved:
-    """:func:`_solve_alone` in Newton batches of ``solve_chunk``: the taken slots of the
-    one buffer ``idx`` (chunk,), a prefix, padding only in the last batch."""
-    chunk, solve_chunk = sw.opts.chunk, sw.opts.solve_chunk
-    total = jnp.sum(taken)
-    out = _no_solutions(sw, chunk)
+def _in_batches(sw: Sweep, size: int, total, solve_rows) -> Solved:
+    """A :class:`Solved` of ``size`` slots, the first ``total`` rows of a dense list solved in
+    Newton batches of ``solve_chunk`` (padding only in the last one): ``solve_rows(rows,
+    ok)`` gives the slots the batch's rows fill (``size``: none) and their :class:`Solved`."""
+    solve_chunk = sw.opts.solve_chunk
 
     def solve_batch(c):
         j, out = c
         rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
-        ok = rows < total
-        dst = jnp.where(ok, rows, chunk)
-        new = _solve_slots(sw, pre0, idx[jnp.minimum(rows, chunk - 1)], ok)
+        dst, new = solve_rows(rows, rows < total)
         return j + 1, jax.tree_util.tree_map(lambda o, x: o.at[dst].set(x, mode="drop"),
                                              out, new)
 
     _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, solve_batch,
-                            (jnp.int64(0), out))
+                            (jnp.int64(0), _no_solutions(sw, size)))
     return out
+
+
+def _solve_prefix(sw: Sweep, pre0: Prepared, idx, taken) -> Solved:
+    """:func:`_solve_alone` in Newton batches of ``solve_chunk``: the taken slots of the
+    one buffer ``idx`` (chunk,), a prefix, padding only in the last batch."""
+    chunk = sw.opts.chunk
+
+    def solve_rows(rows, ok):
+        return (jnp.where(ok, rows, chunk),
+                _solve_slots(sw, pre0, idx[jnp.minimum(rows, chunk - 1)], ok))
+
+    return _in_batches(sw, chunk, jnp.sum(taken), solve_rows)
 
 
 def _solve_compacted(sw: Sweep, idx, taken) -> Solved:
     """:func:`_solve` of several grasps: the taken slots of all the buffers, dense and in
     order, in Newton batches of ``solve_chunk`` (padding only in the last one)."""
-    chunk, solve_chunk = sw.opts.chunk, sw.opts.solve_chunk
+    chunk = sw.opts.chunk
     size = sw.n * chunk
     flat = taken.reshape(size)
     total = jnp.sum(flat)
@@ -491,24 +500,16 @@ def _solve_compacted(sw: Sweep, idx, taken) -> Solved:
     pos = jnp.where(flat, jnp.cumsum(flat) - 1, size)
     dense = jnp.zeros(size, jnp.int64).at[pos].set(jnp.arange(size), mode="drop")
     flat_idx = idx.reshape(size)
-    out = _no_solutions(sw, size)
 
-    def solve_batch(c):
-        j, out = c
-        rows = j * solve_chunk + jnp.arange(solve_chunk, dtype=jnp.int64)
-        ok = rows < total
+    def solve_rows(rows, ok):
         src = dense[jnp.minimum(rows, size - 1)]
         g = src // chunk
         states = jnp.where(ok[:, None], jax.vmap(sw.candidates.gen)(g, flat_idx[src]),
                            sw.all_detached)
         sol = solve_gathered(sw.pre, g, states, sw.params, sw.opts.n_active)
-        dst = jnp.where(ok, src, size)
-        out = jax.tree_util.tree_map(lambda o, x: o.at[dst].set(x, mode="drop"), out,
-                                     _outputs(sw, sol, states))
-        return j + 1, out
+        return jnp.where(ok, src, size), _outputs(sw, sol, states)
 
-    _, out = lax.while_loop(lambda c: c[0] * solve_chunk < total, solve_batch,
-                            (jnp.int64(0), out))
+    out = _in_batches(sw, size, total, solve_rows)
     return jax.tree_util.tree_map(lambda x: x.reshape((sw.n, chunk) + x.shape[1:]), out)
 
 
