@@ -1,5 +1,6 @@
 """The argument checks the measures share; each error names the argument and what was
-expected."""
+expected. The check stage of the measures, the first (docs/architecture.md): everything a
+call gets is checked here before anything is flattened or traced."""
 
 from __future__ import annotations
 
@@ -102,7 +103,9 @@ def n_devices(devices) -> int:
 
 def check_mask(contact_mask, batch, nc):
     """``contact_mask`` as a boolean array of shape ``batch + (nc,)`` (broadcast), or a
-    TypeError / ValueError naming it."""
+    TypeError / ValueError naming it; None stays None (every contact real)."""
+    if contact_mask is None:
+        return None
     m = jnp.asarray(contact_mask)
     if m.dtype != jnp.bool_:
         raise TypeError(f"contact_mask: expected booleans (True = a real contact), got dtype "

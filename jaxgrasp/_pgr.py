@@ -1,12 +1,21 @@
-"""The PGR search of a batch of grasps: candidates, sweeps over the bound bands, devices, and
-the two compiled search programs.
+"""The PGR of a batch of grasps: its configurations, the two compiled search programs
+(candidates, sweeps over the bound bands, devices) and the re-solve of the best.
 
-A search program returns each grasp's best configuration and its counts (:class:`Searched`);
-the caller re-solves the best configurations differentiably with the program of one
-configuration per grasp (``_configuration.quality_batched``, the PCR's program for the same
-batch), and :func:`searched_result` joins the two. Two programs instead of one: the search
-program does not contain a second Newton solver (a third of its compile time), and the
-re-solve is shared with the PCR (and with H1, which starts from the PCR)."""
+``quality.pgr`` runs these stages in order, each once (docs/architecture.md):
+
+1. check (``_checks``): the arguments, the contact mask included;
+2. prepare (``_prepare.flatten``): one leading batch axis, the padding filled (a ``Flat``);
+3. configurations (:func:`configuration_set`): the method's candidates, a
+   :class:`ConfigurationSet` (H1's come from the forces of the PCR, run here);
+4. program (:func:`best_configuration`): a search program returns each grasp's best
+   configuration and its counts (:class:`Searched`), the program of one configuration per
+   grasp (``_configuration.quality_batched``, the PCR's program for the same batch)
+   re-solves the best ones differentiably, and :func:`searched_result` joins the two;
+5. result (``_result.unflatten``): the caller's batch shape restored.
+
+Two programs instead of one: the search program does not contain a second Newton solver (a
+third of its compile time), and the re-solve is shared with the PCR (and with H1, which
+starts from the PCR)."""
 
 from __future__ import annotations
 
@@ -19,15 +28,19 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxgrasp._batching import BLOCK
+from jaxgrasp._cache import stored_program
+from jaxgrasp._configuration import run_batched
 from jaxgrasp._params import QualityParams
-from jaxgrasp._prepare import Prepared, prepare, with_inverse_stiffness
+from jaxgrasp._prepare import Flat, Prepared, prepare, with_inverse_stiffness
 from jaxgrasp._result import QualityResult, doubted
 from jaxgrasp._search import (
     BAND_MIN, FIRST_ROUND, N_BANDS, SOLVE_CHUNK, SUB_SOLVE_CHUNK, Band, Bounds, Candidates,
     Found, SearchOptions, bands, least_bounds, merge, search,
 )
-from jaxgrasp._sharding import per_device
-from jaxgrasp._states import DETACHED, SLIDING, decode_free
+from jaxgrasp._sharding import per_device, placed
+from jaxgrasp._states import (
+    DETACHED, SLIDING, convention_code, decode_free, h1_free_contacts, h2_configurations,
+)
 
 
 #: a single grasp's search over at most this many chunks of candidates is short (see
@@ -49,6 +62,7 @@ class Searched(NamedTuple):
     in_doubt: jax.Array
 
 
+@jax.jit
 def searched_result(res: QualityResult, found: Searched) -> QualityResult:
     """The PGR result: ``res``, the re-solve of the best configurations (one per grasp),
     with the search's counts; CONVERGED becomes UNCONVERGED_CANDIDATES where in doubt."""
@@ -195,3 +209,64 @@ def pgr_enumerate(grasp, params, free, mask, convention, chunk, prune, n_dev):
     """The search over 3^m configurations of each grasp's ``free`` contacts: exact (all
     free) and H1 (free from the PCR forces) share this compiled program."""
     return pgr_batch(grasp, params, convention, chunk, None, free, mask, prune, n_dev)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigurationSet:
+    """The candidates of a PGR method for a batch of n grasps, as the search programs take
+    them: H2's ``table`` (rows, nc), or the 3^m configurations of each grasp's ``free``
+    contacts (n, nc) (exact: all of them; H1: those the PCR's forces leave free)."""
+
+    table: jax.Array | None
+    free: jax.Array | None
+    n_active: int | None  # H2's h below nc: each candidate is solved on its h contacts
+
+
+def configuration_set(flat: Flat, method: str, h: int, eta_deg: float, convention: str,
+                      n_dev: int) -> ConfigurationSet:
+    """The :class:`ConfigurationSet` of ``method`` ("exact", "h1", "h2") for the flattened
+    grasps; H1 runs the PCR (the program of one configuration per grasp) for its forces."""
+    n, nc = flat.mask.shape
+    if method == "h2":
+        # each H2 candidate is solved on its h attached contacts (the others are detached)
+        return ConfigurationSet(table=jnp.asarray(h2_configurations(nc, h)), free=None,
+                                n_active=h if h < nc else None)
+    if method == "exact":
+        return ConfigurationSet(table=None, free=jnp.ones((n, nc), bool), n_active=None)
+    pcr_res = run_batched(flat.grasp, flat.params, flat.attached, convention_code(convention),
+                          1024, n_dev)
+    lam = pcr_res.lam.reshape(n, nc, 3)
+    free = _uncommitted(h1_free_contacts(lam, flat.grasp.normals, flat.params.mu, convention,
+                                         float(eta_deg)))
+    return ConfigurationSet(table=None, free=free, n_active=None)
+
+
+def best_configuration(flat: Flat, configs: ConfigurationSet, convention: str, chunk: int,
+                       prune: bool, n_dev: int) -> QualityResult:
+    """The PGR of the flattened grasps over ``configs``: the stored search program, then the
+    best configurations re-solved differentiably (the PCR's program, chunk and all), joined
+    by :func:`searched_result`. Committed inputs are put where the programs run."""
+    code = convention_code(convention)
+    nc = flat.mask.shape[1]
+    if configs.table is not None:
+        args = (flat.grasp, flat.params, configs.table, flat.mask, code)
+        found = stored_program(pgr_table, placed(args, n_dev),
+                               chunk=min(chunk, configs.table.shape[0]), prune=prune,
+                               n_dev=n_dev, n_active=configs.n_active)
+    else:
+        args = (flat.grasp, flat.params, configs.free, flat.mask, code)
+        found = stored_program(pgr_enumerate, placed(args, n_dev), chunk=min(chunk, 3**nc),
+                               prune=prune, n_dev=n_dev)
+    found = _uncommitted(found)
+    res = run_batched(flat.grasp, flat.params, found.states, code, 1024, n_dev)
+    return searched_result(res, found)
+
+
+def _uncommitted(x):
+    """A program's outputs (a pytree) as fresh inputs for the next program: an output may be
+    sharded over the devices (or committed to one); uncommitted, like the inputs of a direct
+    call, the next program is the one compiled for those (H1 shares the exact search's,
+    PGR's re-solve the PCR's). Traced values (under jit, grad, vmap) pass through."""
+    def one(a):
+        return a if isinstance(a, jax.core.Tracer) else jnp.asarray(jax.device_get(a))
+    return jax.tree_util.tree_map(one, x)

@@ -1,5 +1,10 @@
 """A grasp made ready for its configurations: flattening, padding and stand-ins.
 
+The prepare stage of the measures (after the checks of ``_checks``, before the
+configurations and the programs; docs/architecture.md): :func:`flatten` gives a batch of
+checked arguments one leading axis (a :class:`Flat`), and inside the programs
+:func:`prepare` computes what all the configurations of a grasp share.
+
 This module owns padding: :func:`fill_padding` gives padded contacts (mask False) the one
 set of harmless stand-in data, for the engine (:func:`flatten`) and the databases alike, and
 :func:`prepare` replaces a whole non-finite or invalid grasp by a stand-in. What a padded
@@ -9,18 +14,18 @@ contact or a stand-in grasp held never reaches a result or a derivative.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp._batching import blocked_map
-from jaxgrasp._checks import check_mask
 from jaxgrasp._forces import state_tables
 from jaxgrasp._grasp import PAD_NORMAL, Grasp, contact_frames, grasp_matrix
 from jaxgrasp._linalg import spd_solve_many_batched
 from jaxgrasp._params import QualityParams
-from jaxgrasp._states import selection_bases
+from jaxgrasp._states import all_attached, selection_bases
 from jaxgrasp._validate import ENGINE_RTOL
 
 
@@ -81,9 +86,29 @@ def stack(grasps, nc: int | None = None) -> tuple[Grasp, jax.Array]:
                  Kz=many(lambda g: g.Kz), w=many(lambda g: g.w)), mask
 
 
-def flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
-    """``(grasp, params, batch shape, mask)`` with one leading batch axis; padded contacts
-    get :func:`fill_padding`'s stand-in data."""
+class Flat(NamedTuple):
+    """A batch of checked grasps with one leading axis (n grasps), as the programs take it."""
+
+    grasp: Grasp  # leading axis n; padded contacts hold fill_padding's stand-ins
+    params: QualityParams  # mu, fmin, fmax, k per contact, (n, nc) each
+    batch: tuple  # the caller's batch shape (``_result.unflatten`` restores it)
+    mask: jax.Array  # (n, nc) bool, False on padded contacts
+    attached: jax.Array  # (n, nc) the PCR's configuration: real contacts attached
+
+
+def flatten(grasp: Grasp, params: QualityParams, contact_mask=None) -> Flat:
+    """The :class:`Flat` batch of a checked grasp; ``contact_mask``: None (every contact
+    real) or booleans of shape ``batch + (nc,)`` (``_checks.check_mask``'s).
+
+    For one grasp this is one compiled program, not a dispatch per reshape and broadcast; a
+    batch's is not (a program's outputs are new arrays: 20,000 grasps' copies cost more than
+    the dispatches)."""
+    if grasp.batch_shape:
+        return _flatten(grasp, params, contact_mask)
+    return _flatten_one(grasp, params, contact_mask)
+
+
+def _flatten(grasp: Grasp, params: QualityParams, contact_mask) -> Flat:
     batch = grasp.batch_shape
     nc = grasp.nc
     n = int(np.prod(batch)) if batch else 1
@@ -92,17 +117,18 @@ def flatten(grasp: Grasp, params: QualityParams, contact_mask=None):
     fparams = params.replace(mu=per(params.mu), fmin=per(params.fmin), fmax=per(params.fmax),
                              k=per(params.k))
     if contact_mask is None:
-        return flat, fparams, batch, jnp.ones((n, nc), bool)
-    mask = check_mask(contact_mask, batch, nc).reshape(n, nc)
+        mask = jnp.ones((n, nc), bool)
+        return Flat(flat, fparams, batch, mask, all_attached(mask))
+    mask = jnp.reshape(contact_mask, (n, nc))
     points, normals, J, stiff = fill_padding(mask, flat.points, flat.normals, flat.J,
                                              flat.center, flat.contact_stiffness)
     flat = flat.replace(points=points, normals=normals, J=J, contact_stiffness=stiff)
-    return flat, fparams, batch, mask
+    return Flat(flat, fparams, batch, mask, all_attached(mask))
 
 
-def unflatten(res, batch):
-    """A result of :func:`flatten`'s leading axis with the batch shape restored."""
-    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
+@jax.jit
+def _flatten_one(grasp, params, contact_mask):
+    return _flatten(grasp, params, contact_mask)
 
 
 @jax.tree_util.register_dataclass

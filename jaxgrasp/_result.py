@@ -1,10 +1,12 @@
 """What the stages hand on: statuses, one configuration's :class:`Solution`, and the public
-results (:class:`QualityResult`, :class:`SmoothResult`)."""
+results (:class:`QualityResult`, :class:`SmoothResult`). The result stage of the measures,
+the last (docs/architecture.md), is :func:`unflatten`: the caller's batch shape restored."""
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import NamedTuple
 
 import jax
@@ -108,6 +110,13 @@ class SmoothResult:
     max_value: jax.Array
     n_used: jax.Array
     n_unconverged: jax.Array
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def unflatten(res, batch: tuple):
+    """A result with one leading axis (``_prepare.flatten``'s) with the batch shape
+    ``batch`` restored, one compiled program."""
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), res)
 
 
 def doubted(status, in_doubt):

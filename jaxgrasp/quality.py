@@ -1,8 +1,10 @@
 """The robustness measures: PCR, PGR, the smooth PGR and one configuration's quality.
 
-Each function checks its arguments (``_checks``), flattens the batch and fills the padding
-(``_prepare``), runs one compiled program (``_configuration``, ``_pgr``, ``_smooth``) and
-restores the batch shape. docs/architecture.md follows a call through these stages.
+Each function runs the same stages in order, each once: it checks its arguments, the contact
+mask included (``_checks``), flattens the batch and fills the padding (``_prepare.flatten``),
+for the PGR chooses the method's configurations (``_pgr.configuration_set``), runs the
+compiled programs (``_configuration``, ``_pgr.best_configuration``, ``_smooth``) and restores
+the batch shape (``_result.unflatten``). docs/architecture.md follows a call through them.
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp._cache import stored_program
 from jaxgrasp._checks import (
     EXACT_NC_LIMIT, METHODS, check_chunk, check_eta, check_h, check_mask, check_method,
     check_states, checked_params, n_devices,
@@ -21,14 +22,11 @@ from jaxgrasp._checks import (
 from jaxgrasp._configuration import basis_one, run_batched
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._params import QualityParams
-from jaxgrasp._pgr import pgr_enumerate, pgr_table, searched_result
-from jaxgrasp._prepare import flatten, unflatten
-from jaxgrasp._result import QualityResult, SmoothResult
-from jaxgrasp._sharding import placed
+from jaxgrasp._pgr import best_configuration, configuration_set
+from jaxgrasp._prepare import flatten
+from jaxgrasp._result import QualityResult, SmoothResult, unflatten
 from jaxgrasp._smooth import SMOOTH_NC_LIMIT, all_configurations, smooth_batch
-from jaxgrasp._states import (
-    DETACHED, all_attached, convention_code, h1_free_contacts, h2_configurations,
-)
+from jaxgrasp._states import DETACHED, convention_code, h2_configurations
 
 __all__ = ["EXACT_NC_LIMIT", "METHODS", "SMOOTH_NC_LIMIT", "configuration_quality",
            "internal_force_basis", "pcr", "pgr", "pgr_smooth"]
@@ -66,9 +64,11 @@ def pcr(grasp: Grasp, params: QualityParams | None = None, *, convention: str = 
     """
     params = checked_params(grasp, _given(params), convention)
     chunk = check_chunk(chunk)
-    flat, fparams, batch, mask, attached = _flat(grasp, params, contact_mask)
-    return _unflatten(run_batched(flat, fparams, attached, convention_code(convention), chunk,
-                                  n_devices(devices)), batch)
+    n_dev = n_devices(devices)
+    contact_mask = check_mask(contact_mask, grasp.batch_shape, grasp.nc)
+    flat = flatten(grasp, params, contact_mask)
+    return unflatten(run_batched(flat.grasp, flat.params, flat.attached,
+                                 convention_code(convention), chunk, n_dev), flat.batch)
 
 
 def pgr(
@@ -139,41 +139,11 @@ def pgr(
     check_eta(eta_deg)
     chunk = check_chunk(chunk)
     n_dev = n_devices(devices)
-    flat, fparams, batch, mask, attached = _flat(grasp, params, contact_mask)
-    n = flat.points.shape[0]
-    code = convention_code(convention)
-    if method == "h2":
-        table = jnp.asarray(h2_configurations(nc, h))
-        # each H2 candidate is solved on its h attached contacts (the others are detached)
-        found = stored_program(pgr_table, placed((flat, fparams, table, mask, code), n_dev),
-                               chunk=min(chunk, table.shape[0]), prune=bool(prune),
-                               n_dev=n_dev, n_active=h if h < nc else None)
-    else:
-        if method == "exact":
-            free = jnp.ones((n, nc), bool)
-        else:
-            pcr_res = run_batched(flat, fparams, attached, code, 1024, n_dev)
-            lam = pcr_res.lam.reshape(n, nc, 3)
-            free = _uncommitted(h1_free_contacts(lam, flat.normals, fparams.mu, convention,
-                                                 float(eta_deg)))
-        found = stored_program(pgr_enumerate, placed((flat, fparams, free, mask, code), n_dev),
-                               chunk=min(chunk, 3**nc),
-                               prune=bool(prune), n_dev=n_dev)
-    # the best configurations re-solved differentiably: the PCR's program (chunk and all)
-    found = _uncommitted(found)
-    res = run_batched(flat, fparams, found.states, code, 1024, n_dev)
-    return _pgr_result(res, found, batch)
-
-
-def _uncommitted(x):
-    """A program's outputs (a pytree) as fresh inputs for the next program: an output may be
-    sharded over the devices (or committed to one); uncommitted, like the inputs of a direct
-    call, the next program is the one compiled for those (H1 shares the exact search's,
-    PGR's re-solve the PCR's). Traced values (under jit, grad, vmap) pass through."""
-    def one(a):
-        return a if isinstance(a, jax.core.Tracer) else jnp.asarray(jax.device_get(a))
-
-    return jax.tree_util.tree_map(one, x)
+    contact_mask = check_mask(contact_mask, grasp.batch_shape, nc)
+    flat = flatten(grasp, params, contact_mask)
+    configs = configuration_set(flat, method, h, eta_deg, convention, n_dev)
+    return unflatten(best_configuration(flat, configs, convention, chunk, bool(prune), n_dev),
+                     flat.batch)
 
 
 @functools.lru_cache(maxsize=1)
@@ -187,40 +157,6 @@ def _given(params):
     if params is None and jax.config.jax_enable_x64:
         return _default_params()
     return params
-
-
-def _flat(grasp: Grasp, params: QualityParams, contact_mask):
-    """``(grasp, params, batch shape, mask, all attached)``: ``_prepare.flatten`` and the
-    PCR's configuration (``all_attached``). For one grasp they are one compiled program, not
-    a dispatch per reshape and broadcast; a batch's are not (a program's outputs are new
-    arrays: 20,000 grasps' copies cost more than the dispatches). The mask is checked
-    first, outside the program (its errors are the caller's, not a trace's)."""
-    if grasp.batch_shape:
-        flat, fparams, batch, mask = flatten(grasp, params, contact_mask)
-        return flat, fparams, batch, mask, all_attached(mask)
-    if contact_mask is not None:
-        contact_mask = check_mask(contact_mask, (), grasp.nc)
-    flat, fparams, mask, attached = _flatten_program(grasp, params, contact_mask)
-    return flat, fparams, (), mask, attached
-
-
-@jax.jit
-def _flatten_program(grasp, params, contact_mask):
-    flat, fparams, _, mask = flatten(grasp, params, contact_mask)
-    return flat, fparams, mask, all_attached(mask)
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def _unflatten(res, batch):
-    """``_prepare.unflatten`` as one compiled program."""
-    return unflatten(res, batch)
-
-
-@functools.partial(jax.jit, static_argnums=2)
-def _pgr_result(res, found, batch):
-    """The PGR's result (``_pgr.searched_result``) with the batch shape restored, one
-    compiled program."""
-    return unflatten(searched_result(res, found), batch)
 
 
 def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature,
@@ -265,20 +201,21 @@ def pgr_smooth(grasp: Grasp, params: QualityParams | None = None, *, temperature
                 f"method='exact' with nc={nc}: the smooth PGR solves all 3^{nc} = {3**nc:.3g} "
                 f"configurations; above nc={SMOOTH_NC_LIMIT} pass allow_large=True, or use "
                 "method='h2'")
-        table = all_configurations(nc)
     elif method == "h2":
-        table = h2_configurations(nc, check_h(h, nc))
+        h = check_h(h, nc)
     else:
         raise ValueError(f"method: expected 'exact' or 'h2', got {method!r}")
     chunk = check_chunk(chunk)
     if not isinstance(temperature, jax.core.Tracer) and not np.all(np.asarray(temperature) > 0):
         raise ValueError(f"temperature: expected a positive value, got {temperature!r}")
-    flat, fparams, batch, mask, _ = _flat(grasp, params, contact_mask)
-    n = flat.points.shape[0]
-    T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), batch).reshape(n)
-    res = smooth_batch(flat, fparams, jnp.asarray(table), T, convention_code(convention),
-                       min(chunk, table.shape[0]), mask)
-    return _unflatten(res, batch)
+    contact_mask = check_mask(contact_mask, grasp.batch_shape, nc)
+    flat = flatten(grasp, params, contact_mask)
+    table = all_configurations(nc) if method == "exact" else h2_configurations(nc, h)
+    n = flat.mask.shape[0]
+    T = jnp.broadcast_to(jnp.asarray(temperature, jnp.float64), flat.batch).reshape(n)
+    res = smooth_batch(flat.grasp, flat.params, jnp.asarray(table), T,
+                       convention_code(convention), min(chunk, table.shape[0]), flat.mask)
+    return unflatten(res, flat.batch)
 
 
 def configuration_quality(grasp: Grasp, states, params: QualityParams | None = None, *,
@@ -307,12 +244,14 @@ def configuration_quality(grasp: Grasp, states, params: QualityParams | None = N
     params = checked_params(grasp, _given(params), convention)
     states = check_states(states, grasp)
     chunk = check_chunk(chunk)
-    flat, fparams, batch, mask, _ = _flat(grasp, params, contact_mask)
-    n = flat.points.shape[0]
-    states = jnp.where(mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
-    res = run_batched(flat, fparams, states, convention_code(convention), chunk,
-                      n_devices(devices))
-    return _unflatten(res, batch)
+    n_dev = n_devices(devices)
+    contact_mask = check_mask(contact_mask, grasp.batch_shape, grasp.nc)
+    flat = flatten(grasp, params, contact_mask)
+    n = flat.mask.shape[0]
+    states = jnp.where(flat.mask, states.reshape(n, grasp.nc), DETACHED).astype(jnp.int32)
+    res = run_batched(flat.grasp, flat.params, states, convention_code(convention), chunk,
+                      n_dev)
+    return unflatten(res, flat.batch)
 
 
 def internal_force_basis(grasp: Grasp, states, *, convention: str = "paper",

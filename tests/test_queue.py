@@ -107,7 +107,7 @@ def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
     path = db.example_db(tmp_path / "power.h5", n=4, nc_range=(9, 15), seed=5)
     data = db.read(path)
     params = jaxgrasp.QualityParams()
-    flat, fparams, _, mask = flatten(data.grasps(), params, jnp.asarray(data.mask))
+    flat, fparams, _, mask, _ = flatten(data.grasps(), params, jnp.asarray(data.mask))
     rng = np.random.default_rng(2)
     n, h = 256, 3
     gid = rng.integers(0, 4, n)

@@ -146,7 +146,7 @@ def test_pooled_newton_equals_each_problem_alone(ref_grasps):
 def test_engine_calls_no_lapack(ref_grasps):
     """Two host devices running LAPACK custom calls at once deadlock on jaxlib 0.10.2."""
     g = ref_grasps[4]
-    flat, fp, _, mask = _prepare.flatten(g, jaxgrasp.QualityParams(), np.ones(4, bool))
+    flat, fp, _, mask, _ = _prepare.flatten(g, jaxgrasp.QualityParams(), np.ones(4, bool))
     free = jnp.ones((1, 4), bool)
     paper = _states.convention_code("paper")
     texts = [
