@@ -119,6 +119,7 @@ def _files(folder):
     return {p.relative_to(folder) for p in pathlib.Path(folder).rglob("*") if p.is_file()}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_second_process_compiles_nothing(tmp_path):
     env = dict(os.environ, **{ENV_VAR: str(tmp_path / "cache")})

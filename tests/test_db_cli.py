@@ -65,6 +65,7 @@ def test_layout_errors_name_the_dataset(tmp_path):
         db.read(tmp_path / "none.h5")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_score_values_interruption_and_resume(example, tmp_path, monkeypatch):
     d = db.read(example)
@@ -458,6 +459,7 @@ def test_cli_words_status_names_and_real_states(example, tmp_path):
     np.testing.assert_array_equal(h5["states"] != 0, d.mask)  # 0: padding in the HDF5 file
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_a_small_database_is_one_small_chunk_that_says_what_it_compiles(tmp_path):
     # 3 grasps: one chunk of 8 (a chunk of 1024 computed 1021 copies on every run)

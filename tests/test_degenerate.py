@@ -105,6 +105,7 @@ def test_fmin_close_to_fmax(g4):
     assert b <= b_ref
 
 
+@pytest.mark.slow
 def test_deterministic_and_independent_of_the_batch(g4):
     a, b = jaxgrasp.pgr(g4), jaxgrasp.pgr(g4)
     assert float(a.value) == float(b.value) and np.array_equal(a.lam, b.lam)

@@ -49,6 +49,7 @@ def test_process_shard_partitions(n, count):
     assert max(sizes) - min(sizes) <= 1
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     port = str(_free_port())
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}

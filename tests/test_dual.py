@@ -111,6 +111,7 @@ def test_dual_bound_is_below_every_optimum_and_tight_at_its_own(power):
     assert pruned > 0  # the bound of the best prunes some configurations
 
 
+@pytest.mark.slow
 def test_h2_pruned_by_the_dual_bound_finds_the_best_configuration(power):
     """The pruned H2 search (alone and in a batch) returns the best of all its
     configurations, the first in nchoosek order, and solves fewer of them."""

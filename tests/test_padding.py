@@ -121,6 +121,7 @@ def test_smooth_pgr_ignores_padding(mixed):
         assert int(res.n_used[i]) == int(ref.n_used)
 
 
+@pytest.mark.slow
 def test_stack_pads_and_masks(mixed):
     items, _, _ = mixed
     grasps = [g for g, _ in items]

@@ -15,6 +15,7 @@ def rows():
     return paper.sweep([4], synergies=[1, 2, 3], mus=(0.5, 0.8), methods=["pcr", "exact"])
 
 
+@pytest.mark.slow
 def test_zero_synergy_columns_equal_fewer_synergies(hand, rows):
     # the sweep pads S with zero columns, which add no internal-force direction: the values
     # and states are those of the first n synergies, to rounding (at most 1.7e-11 relative,

@@ -97,6 +97,7 @@ def test_active_first_equals_the_stable_sort():
             np.testing.assert_array_equal(active_first(jnp.asarray(states), h), want)
 
 
+@pytest.mark.slow
 def test_sub_problems_in_contact_space_equal_the_full_problems(tmp_path):
     """H2's sub-problems (at most h non-detached contacts, solved on those contacts only and
     in contact space, ``C = W Kq^-1 W^T`` by Woodbury's identity) equal the full

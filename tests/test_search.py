@@ -17,6 +17,7 @@ def _all_states(nc):
     return np.stack([(idx // 3 ** (nc - 1 - j)) % 3 + 1 for j in range(nc)], 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("convention", ["paper", "syngrasp"])
 def test_pruning_is_exact_and_counts_are_true(ref_grasps, convention):
     g = ref_grasps[5]
@@ -128,6 +129,7 @@ def test_line_search_trials_equal_the_cost(ref_grasps):
     np.testing.assert_allclose(fast[ok], direct[ok], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_pooled_newton_equals_each_problem_alone(ref_grasps):
     """The refilled pool (and its drain pool) only reorders the work."""
     pb, feasible, params = _problems(ref_grasps[6])
