@@ -118,11 +118,11 @@ def _flatten(grasp: Grasp, params: QualityParams, contact_mask) -> Flat:
                              k=per(params.k))
     if contact_mask is None:
         mask = jnp.ones((n, nc), bool)
-        return Flat(flat, fparams, batch, mask, all_attached(mask))
-    mask = jnp.reshape(contact_mask, (n, nc))
-    points, normals, J, stiff = fill_padding(mask, flat.points, flat.normals, flat.J,
-                                             flat.center, flat.contact_stiffness)
-    flat = flat.replace(points=points, normals=normals, J=J, contact_stiffness=stiff)
+    else:
+        mask = jnp.reshape(contact_mask, (n, nc))
+        points, normals, J, stiff = fill_padding(mask, flat.points, flat.normals, flat.J,
+                                                 flat.center, flat.contact_stiffness)
+        flat = flat.replace(points=points, normals=normals, J=J, contact_stiffness=stiff)
     return Flat(flat, fparams, batch, mask, all_attached(mask))
 
 
