@@ -167,12 +167,14 @@ def _check_demo_options(args, ncs) -> None:
     from jaxgrasp import hands
     from jaxgrasp._checks import check_eta, check_h
     from jaxgrasp._params import check_param_rules
+    from jaxgrasp.hands._paradigmatic import N_SYNERGIES
+    from jaxgrasp.hands._serial import check_synergy_count
 
     for nc in ncs:
         hands.reference_contacts(nc)  # an unknown nc
     check_h(args.h, min(ncs))  # H2 of every --nc
     check_eta(args.eta)
-    hands.paradigmatic().synergy_matrix(args.synergies)
+    check_synergy_count(args.synergies, N_SYNERGIES)  # the hand is not built: it compiles
     check_param_rules({k: getattr(args, k) for k in PARAMS})
 
 

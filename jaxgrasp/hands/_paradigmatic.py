@@ -11,6 +11,9 @@ import jax.numpy as jnp
 
 from jaxgrasp.hands._serial import Finger, Hand
 
+# columns of the Santello synergy matrix: the most synergies paradigmatic() offers
+N_SYNERGIES = int(np.shape(data.SANTELLO_SYNERGIES)[1])
+
 
 @functools.lru_cache(maxsize=None)
 def paradigmatic() -> Hand:

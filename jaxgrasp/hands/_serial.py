@@ -220,6 +220,12 @@ jax.tree_util.register_dataclass(
     meta_fields=["name", "kinds"])
 
 
+def check_synergy_count(n_synergies, nmax: int) -> None:
+    """A count of synergies in [0, nmax] (plain Python: nothing compiles)."""
+    if int(n_synergies) != n_synergies or not 0 <= n_synergies <= nmax:
+        raise ValueError(f"synergies: expected an integer in [0, {nmax}], got {n_synergies}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Hand:
     """A hand: fingers (serial chains) on a palm carried by an optional wrist chain.
@@ -349,9 +355,7 @@ class Hand:
 
     def synergy_matrix(self, n_synergies: int) -> jax.Array:
         """(nq, n_synergies): the first columns of the synergy matrix."""
-        nmax = self.synergies.shape[1]
-        if int(n_synergies) != n_synergies or not 0 <= n_synergies <= nmax:
-            raise ValueError(f"synergies: expected an integer in [0, {nmax}], got {n_synergies}")
+        check_synergy_count(n_synergies, self.synergies.shape[1])
         return self.synergies[:, : int(n_synergies)]
 
     def synergies_from(self, synergies) -> jax.Array:
