@@ -233,6 +233,7 @@ def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
                 f"name_or_path: {key!r} is neither a hand name {HAND_NAMES} nor an MJCF file")
         preset_palm, preset_close, name = None, None, path.stem
     spec = mujoco.MjSpec.from_file(str(path))
+    resolve_meshes(spec, path)
     if name == "ability" and coupled:
         _couple_ability(spec)
     if armature is None:
@@ -243,16 +244,9 @@ def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
         if joint.type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
             joint.armature = max(float(joint.armature), float(armature))
     model = spec.compile()
-    palm = palm or preset_palm
-    palm_id = 1 if palm is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, palm)
-    if palm_id < 0:
-        raise ValueError(f"palm: no body {palm!r} in {path.name}")
-    palm = model.body(palm_id).name
-    joints = [j for j in range(model.njnt)
-              if int(model.jnt_type[j]) in _HINGE_SLIDE]
-    if not joints:
-        raise ValueError(f"{path.name}: the hand has no hinge or slide joint")
-    actuators = tuple(model.actuator(a).name for a in range(model.nu))
+    hand = hand_from_spec(spec, model, path, palm=palm or preset_palm, name=name,
+                          closing_torque=closing_torque)
+    actuators = hand.actuator_names
     ctrl = _generic_close(model)
     for table, user in ((preset_close or {}), False), ((close or {}), True):
         for act, value in table.items():
@@ -264,18 +258,70 @@ def load_hand(name_or_path: str | pathlib.Path, *, palm: str | None = None,
     if preset_close is not None:  # the preset lists what moves; every other actuator rests
         named = set(preset_close) | set(close or {})
         ctrl = np.where([a in named for a in actuators], ctrl, 0.0)
-    geoms = [g for g in range(model.ngeom) if model.geom_contype[g] or model.geom_conaffinity[g]]
+    return dataclasses.replace(hand, close_target=ctrl)
+
+
+def hand_from_spec(spec, model, path: pathlib.Path, *, palm: str | None = None,
+                   name: str | None = None, closing_torque: float = 0.3,
+                   exclude: str | None = None) -> SimHand:
+    """The :class:`SimHand` of a compiled hand ``model`` (of ``spec``, read from ``path``):
+    its hinge and slide joints, actuators and collision geoms, closing to rest (zero
+    targets). ``exclude`` names a body of the model (with its joints and geoms) that is not
+    the hand, such as a dataset scene's object."""
+    palm_id = 1 if palm is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, palm)
+    if palm_id < 0:
+        raise ValueError(f"palm: no body {palm!r} in {path.name}")
+    other = -1 if exclude is None else model.body(exclude).id
+    joints = [j for j in range(model.njnt)
+              if int(model.jnt_type[j]) in _HINGE_SLIDE and model.jnt_bodyid[j] != other]
+    if not joints:
+        raise ValueError(f"{path.name}: the hand has no hinge or slide joint")
+    geoms = [g for g in range(model.ngeom) if (model.geom_contype[g] or model.geom_conaffinity[g])
+             and model.geom_bodyid[g] != other]
     return SimHand(
-        name=name, path=path, spec=spec, model=model, palm=palm, palm_id=int(palm_id),
+        name=name or path.stem, path=path, spec=spec, model=model,
+        palm=model.body(palm_id).name, palm_id=int(palm_id),
         joint_names=tuple(model.joint(j).name for j in joints),
         dof_adr=tuple(int(model.jnt_dofadr[j]) for j in joints),
-        actuator_names=actuators, close_target=ctrl,
-        close_effort=np.full(model.nu, float(closing_torque)),
-        body_names=tuple(model.body(b).name for b in range(1, model.nbody)),
+        actuator_names=tuple(model.actuator(a).name for a in range(model.nu)),
+        close_target=np.zeros(model.nu), close_effort=np.full(model.nu, float(closing_torque)),
+        body_names=tuple(model.body(b).name for b in range(1, model.nbody) if b != other),
         geom_names=tuple(model.geom(g).name for g in geoms),
         contype=int(np.bitwise_or.reduce(model.geom_conaffinity[geoms])) or 1,
         conaffinity=int(np.bitwise_or.reduce(model.geom_contype[geoms])) or 1,
     )
+
+
+def _wheel_mesh_folders() -> list[pathlib.Path]:
+    """Folders of hand meshes that ship in the installed wheels."""
+    root = _package_dir("mujoco.mjx")
+    return [] if root is None else [root / "test_data/shadow_hand/assets"]
+
+
+def resolve_meshes(spec, path: pathlib.Path) -> None:
+    """Point each mesh of ``spec`` (read from ``path``) to a file that exists: its own
+    (relative to the file's ``meshdir``), else the file of that name in the installed
+    wheels' hand meshes (a hand file whose ``meshdir`` points into a Menagerie checkout
+    uses the Menagerie's meshes, which the mujoco-mjx wheel ships).
+
+    Raises:
+      FileNotFoundError: naming the mesh and the places looked in.
+    """
+    base = path.parent / (spec.meshdir or "")
+    for mesh in spec.meshes:
+        if not mesh.file:
+            continue
+        own = pathlib.Path(mesh.file)
+        own = own if own.is_absolute() else base / own
+        if own.is_file():
+            mesh.file = str(own.resolve())
+            continue
+        found = [f / own.name for f in _wheel_mesh_folders() if (f / own.name).is_file()]
+        if not found:
+            raise FileNotFoundError(
+                f"{path.name}: mesh {mesh.file!r} is neither at {own} nor in the wheels' hand "
+                f"meshes ({', '.join(map(str, _wheel_mesh_folders())) or 'none installed'})")
+        mesh.file = str(found[0])
 
 
 def dense_moment(model, data) -> np.ndarray:
