@@ -34,6 +34,7 @@ MARGIN = 0.002
 # DexGraspBench's q1 takes fingertip contacts within 5 mm, with half the friction
 Q1_MARGIN, Q1_FRICTION_FACTOR = 0.005, 0.5
 MU = 0.6  # the replay's friction
+EXACT_MAX_NC = 12  # exact PGR up to 3^12 configurations a grasp, H2 above
 LEVER = 0.05  # m: a contact's force limit is the servo's torque limit over 5 cm
 MEASURES = ("pcr", "pgr", "pgr_h2", "fc_l1", "q1_dgb", "sigma_min_G", "isotropy", "nc")
 WITH_STATUS = ("pcr", "pgr", "pgr_h2")
@@ -117,18 +118,16 @@ def _status_names(r):
 def score_all(grasps, fmax, weight, progress):
     """{measure: (values, statuses or None)} over ``grasps`` (NumPy dicts), each measure in
     batched calls: PCR and PGR H2 one padded call each, PGR exact one padded call over the
-    grasps within the library's limit (H2 above it)."""
+    grasps with at most EXACT_MAX_NC contacts (H2 above)."""
     import jax.numpy as jnp
 
     import jaxgrasp as jg
     from jaxgrasp import measures
-    from jaxgrasp._checks import EXACT_NC_LIMIT
-
     n = len(grasps)
     gs = [jg.make_grasp(**a) for a in grasps]
     nc = np.array([g.nc for g in gs])
     out = {m: (np.full(n, np.nan), np.full(n, "", dtype=object)) for m in WITH_STATUS}
-    method = np.where(nc <= EXACT_NC_LIMIT, "exact", "h2").astype(object)
+    method = np.where(nc <= EXACT_MAX_NC, "exact", "h2").astype(object)
     params = lambda idx: jg.QualityParams(mu=MU, fmin=0.01 * weight[idx][:, None],  # noqa: E731
                                           fmax=fmax[idx][:, None])
     timings = {}

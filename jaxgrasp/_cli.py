@@ -190,6 +190,8 @@ def _score(args) -> int:
     launch = _distributed.launch_options(args.distributed, args.coordinator,
                                          args.num_processes, args.process_id)
     params = {k: getattr(args, k) for k in PARAMS}
+    if args.format != "db":
+        args.db = _dataset_db(args)
     options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
                    resume=args.resume, overwrite=args.overwrite, params=params,
                    devices=args.devices, lam=args.lam, progress=not args.quiet)
@@ -219,6 +221,37 @@ def _score(args) -> int:
     bad = {k: v for k, v in summary.get("merged", summary).get("status", {}).items()
            if k not in ("CONVERGED", "INFEASIBLE")}
     return EXIT_UNCONVERGED if bad else EXIT_OK
+
+
+def _dataset_db(args) -> str:
+    """The jaxgrasp database of a dataset folder (``--format``), ``OUT.grasps.h5``: written
+    (atomically) unless a resumed run finds it; rows keep the dataset's order."""
+    import pathlib
+
+    if not (args.margin >= 0 and args.margin < 0.1):
+        raise ValueError(f"margin: expected a distance in [0, 0.1) m, got {args.margin}")
+    path = pathlib.Path(str(args.out) + ".grasps.h5")
+    if args.resume and path.exists():
+        print(f"jaxgrasp: --resume: scoring the grasps of {path}", file=sys.stderr)
+        return str(path)
+    try:
+        from jaxgrasp import datasets
+        from jaxgrasp.mujoco import _datasets
+    except ImportError as err:
+        raise ValueError(f"format: {args.format} needs the mujoco extra ({err})") from None
+    from jaxgrasp import db
+
+    grasps = datasets.read(args.db, format=args.format)
+    arrays, reasons = _datasets.dataset_grasps(grasps, margin=args.margin,
+                                               progress=not args.quiet)
+    bad = [e for e in grasps.error if e]
+    empty = sum(1 for e, r in zip(grasps.error, reasons) if r and not e)
+    print(f"jaxgrasp: {len(grasps)} grasp files in {args.db}: {len(bad)} unreadable, {empty} "
+          "without contacts (both scored INFEASIBLE: quality 0)"
+          + (f"; the first unreadable: {bad[0]}" if bad else ""), file=sys.stderr)
+    db.write(path, arrays, source=f"{args.format}:{pathlib.Path(args.db).resolve()}",
+             hand=str(grasps.hand_xml), units="m, N, N m/rad")
+    return str(path)
 
 
 def _merge(args) -> int:
@@ -336,7 +369,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "Per-grasp mu/fmin/fmax in the database override the options. Exit codes: "
                     "0 ok, 2 usage or file error, 3 some grasp did not converge or was "
                     "non-finite (flagged in its status).")
-    sc.add_argument("db", help="database file (.h5 or .npz)")
+    sc.add_argument("db", help="database file (.h5 or .npz), or a dataset folder with --format")
+    sc.add_argument("--format", choices=("db", "dexgraspbench", "dexgraspnet"), default="db",
+                    help="what DB is: a jaxgrasp database (default), a DexGraspBench checkout "
+                         "or graspdata folder, or a DexGraspNet checkout; a dataset's grasps "
+                         "(contacts at the grasp posture, MuJoCo) are written to "
+                         "OUT.grasps.h5 and scored from there (needs the mujoco extra)")
+    sc.add_argument("--margin", type=float, default=0.002,
+                    help="with --format: contact distance margin in m (default 0.002, "
+                         "DexGraspBench's contact threshold)")
     sc.add_argument("--out", required=True, help="results file (.h5, .csv or .parquet)")
     sc.add_argument("--method", choices=scoring.METHODS, default="exact",
                     help="pcr, or the PGR by exact search or heuristic h1 / h2 (default: exact)")

@@ -14,7 +14,8 @@ from jaxgrasp import datasets  # noqa: E402
 
 HALF = 0.02  # the box's half size, m
 
-# a palm with two fingers sliding along x towards each other, position servos kp 200 N/m
+# a palm with two fingers sliding along x towards each other and a third along -y, position
+# servos kp 200 N/m
 HAND = """<mujoco model="mini">
   <compiler autolimits="true"/>
   <worldbody>
@@ -28,11 +29,16 @@ HAND = """<mujoco model="mini">
         <joint name="R" type="slide" axis="-1 0 0" range="-0.03 0.05"/>
         <geom type="box" size="0.004 0.015 0.015" mass="0.02"/>
       </body>
+      <body name="back" pos="0 0.05 -0.05">
+        <joint name="B" type="slide" axis="0 -1 0" range="-0.03 0.05"/>
+        <geom type="box" size="0.015 0.004 0.015" mass="0.02"/>
+      </body>
     </body>
   </worldbody>
   <actuator>
     <position name="aL" joint="L" kp="200" forcerange="-5 5"/>
     <position name="aR" joint="R" kp="200" forcerange="-5 5"/>
+    <position name="aB" joint="B" kp="200" forcerange="-5 5"/>
   </actuator>
 </mujoco>
 """
@@ -74,16 +80,16 @@ def bench(tmp_path_factory):
         json.dumps({"mass": 8 * HALF ** 3 * 500.0, "density": 500.0, "scale": 1.0}))
     grasps = root / "output/mini/graspdata/box/scale100_pose000"
     touch = 0.05 - HALF - 0.004  # the slide that brings a pad's face to the box
-    _save(grasps / "0.npy", _grasp([touch + 0.001, touch + 0.001]))
-    _save(grasps / "1.npy", _grasp([-0.03, -0.03]))
-    bad = _grasp([touch, touch])
+    _save(grasps / "0.npy", _grasp([touch + 0.001] * 3))
+    _save(grasps / "1.npy", _grasp([-0.03] * 3))
+    bad = _grasp([touch] * 3)
     del bad["obj_scale"]
     _save(grasps / "2.npy", bad)
-    nan = _grasp([touch, touch])
+    nan = _grasp([touch] * 3)
     nan["grasp_qpos"][8] = np.nan
     _save(grasps / "3.npy", nan)
-    _save(grasps / "4.npy", {**_grasp([touch, touch]), "grasp_qpos": np.zeros(5)})
-    _save(grasps / "5.npy", _grasp([touch, touch], obj="assets/obj/nowhere"))
+    _save(grasps / "4.npy", {**_grasp([touch] * 3), "grasp_qpos": np.zeros(5)})
+    _save(grasps / "5.npy", _grasp([touch] * 3, obj="assets/obj/nowhere"))
     (grasps / "6.npy").write_bytes(b"not a numpy file")
     return root
 
@@ -91,13 +97,13 @@ def bench(tmp_path_factory):
 def test_reads_rows_in_order_and_flags_each_malformed_file(bench):
     gs = datasets.read(bench, format="dexgraspbench")
     assert len(gs) == 7 and gs.stages == ("pregrasp", "grasp", "squeeze")
-    assert gs.joint_names == ("L", "R")
+    assert gs.joint_names == ("L", "R", "B")
     assert [s.rsplit("/", 1)[1] for s in gs.source] == [f"{k}.npy" for k in range(7)]
     assert gs.ok.tolist() == [True, True, False, False, False, False, False]
     err = gs.error
     assert "2.npy: missing field 'obj_scale'" in err[2]
-    assert "3.npy: grasp_qpos: expected 9 finite numbers" in err[3] and "NaN" in err[3]
-    assert "4.npy: grasp_qpos: expected 9 finite numbers" in err[4] and "(5,)" in err[4]
+    assert "3.npy: grasp_qpos: expected 10 finite numbers" in err[3] and "NaN" in err[3]
+    assert "4.npy: grasp_qpos: expected 10 finite numbers" in err[4] and "(5,)" in err[4]
     assert "obj_path: no convex pieces" in err[5] and "nowhere" in err[5]
     assert "6.npy: not a grasp file" in err[6]
     assert np.isnan(gs.scale[2]) and gs.scale[0] == 1.0
@@ -149,7 +155,7 @@ def test_scene_has_each_piece_as_a_geom_and_the_benchmark_mass(scene):
     assert m.opt.timestep == 0.004 and m.opt.noslip_iterations == 2
     assert int(m.opt.cone) == int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     assert np.all(m.geom_condim == 4) and np.allclose(m.geom_friction[:, 0], 0.6)
-    assert sc.hand.joint_names == ("L", "R") and sc.ctrl_map.shape == (2, 2)
+    assert sc.hand.joint_names == ("L", "R", "B") and sc.ctrl_map.shape == (3, 3)
 
 
 def test_stored_grasp_has_one_contact_per_touching_body(scene):
@@ -159,13 +165,13 @@ def test_stored_grasp_has_one_contact_per_touching_body(scene):
     gs, sc = scene
     sg = D.stored_grasp(sc, gs.wrist_pose["grasp"][0], gs.postures["grasp"][0],
                         gs.object_pose[0])
-    assert sorted(sg.bodies) == ["left", "right"] and sg.n_raw >= 2
+    assert sg.bodies == ("left", "right", "back") and sg.n_raw >= 3
     g = sg.grasp
-    assert g.nc == 2 and g.J.shape == (6, 2) and g.S.shape == (2, 2)
+    assert g.nc == 3 and g.J.shape == (9, 3) and g.S.shape == (3, 3)
     pts, nrm = np.asarray(g.points), np.asarray(g.normals)
-    # on the box's x faces, pressing inwards
-    assert np.allclose(np.abs(pts[:, 0]), HALF, atol=2e-3)
-    assert np.allclose(nrm[:, 0], -np.sign(pts[:, 0]), atol=1e-6)
+    # on the box's faces x = -HALF, x = +HALF, y = +HALF, pressing inwards
+    assert np.allclose(pts[[0, 1, 2], [0, 0, 1]], [-HALF, HALF, HALF], atol=2e-3)
+    assert np.allclose(nrm, [[1, 0, 0], [-1, 0, 0], [0, -1, 0]], atol=1e-6)
     open_ = D.stored_grasp(sc, gs.wrist_pose["grasp"][1], gs.postures["grasp"][1],
                            gs.object_pose[1])
     assert open_.grasp is None and open_.bodies == ()
@@ -221,3 +227,44 @@ def test_pickled_grasp_files_are_plain_dicts(bench):
         assert f.read(6) == b"\x93NUMPY"
     assert isinstance(np.load(path, allow_pickle=True).item(), dict)
     assert pickle.dumps(1)  # the files are pickles: the module doc says to read trusted ones
+
+
+def test_score_takes_a_dataset_folder_row_for_row(bench, scene, tmp_path, capsys):
+    """`jaxgrasp score --format dexgraspbench`: one results row per grasp file in the
+    dataset's order, unreadable and contactless files scored 0 (INFEASIBLE) without stopping
+    the others, the values those of the library's calls, and the version and options beside
+    the CSV."""
+    from jaxgrasp._cli import main
+    from jaxgrasp import measures, scoring
+    from jaxgrasp.mujoco import _datasets as D
+
+    gs, sc = scene
+    g = D.stored_grasp(sc, gs.wrist_pose["grasp"][0], gs.postures["grasp"][0],
+                       gs.object_pose[0]).grasp
+    opts = ["--format", "dexgraspbench", "--mu", "0.6", "--fmin", "0.01", "--fmax", "5",
+            "--quiet"]
+    want = {"fc_l1": float(measures.ferrari_canny(g, 0.6, norm="L1")),
+            "pcr": float(jaxgrasp.pcr(g, jaxgrasp.QualityParams(mu=0.6, fmin=0.01,
+                                                                fmax=5.0)).value)}
+    for method, value in want.items():
+        out = tmp_path / f"{method}.csv"
+        assert main(["score", str(bench), "--out", str(out), "--method", method, *opts]) == 0
+        res = scoring.read_results(out)
+        assert res["index"].tolist() == list(range(7))
+        assert list(res["object_id"]) == list(gs.source)
+        assert res["status"][0] == jaxgrasp.Status.CONVERGED and value > 0
+        np.testing.assert_allclose(res["value"][0], value, rtol=1e-9)
+        assert np.all(res["value"][1:] == 0)
+        assert np.all(res["status"][1:] == jaxgrasp.Status.INFEASIBLE)
+        side = json.loads((tmp_path / f"{method}.csv.json").read_text())
+        assert side["jaxgrasp_version"] == jaxgrasp.__version__
+        assert side["run"]["method"] == method and side["run"]["params"]["mu"] == 0.6
+        text = out.read_text().splitlines()
+        if method == "fc_l1":  # a closed-form measure searches no configuration
+            assert text[1].split(",")[5:7] == ["", ""]
+    err = capsys.readouterr().err
+    assert "7 grasp files in" in err and "5 unreadable, 1 without contacts" in err
+    assert "the first unreadable: " in err and "2.npy: missing field 'obj_scale'" in err
+    rc = main(["score", str(tmp_path / "none"), "--out", str(tmp_path / "x.csv"), *opts])
+    assert rc == 2
+    assert "root: expected a DexGraspBench folder" in capsys.readouterr().err

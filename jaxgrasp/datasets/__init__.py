@@ -17,7 +17,7 @@ Example:
 from __future__ import annotations
 
 from jaxgrasp.datasets._dexgraspbench import read_dexgraspbench
-from jaxgrasp.datasets._set import GraspSet, ObjectModel, read_obj_pieces
+from jaxgrasp.datasets._set import GraspSet, ObjectModel, from_arrays, read_obj_pieces
 
 FORMATS = ("dexgraspbench", "dexgraspnet")
 
@@ -37,5 +37,5 @@ def read(root, format: str, **kwargs) -> GraspSet:
     return (read_dexgraspbench if format == "dexgraspbench" else read_dexgraspnet)(root, **kwargs)
 
 
-__all__ = ["FORMATS", "GraspSet", "ObjectModel", "read", "read_dexgraspbench",
+__all__ = ["FORMATS", "GraspSet", "ObjectModel", "from_arrays", "read", "read_dexgraspbench",
            "read_dexgraspnet", "read_obj_pieces"]

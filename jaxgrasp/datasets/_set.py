@@ -156,3 +156,76 @@ def check_pose(pose, where: str) -> np.ndarray:
     if not q > 0:
         raise ValueError(f"{where}: the quaternion is zero")
     return np.r_[p[:3], p[3:] / q]
+
+
+def from_arrays(hand_xml, objects, object_id, scale, object_pose, postures, *,
+                wrist_pose=None, joint_names=None, dataset: str = "user") -> GraspSet:
+    """A GraspSet of your own grasps (one stage, "grasp"), checked.
+
+    Args:
+      hand_xml: the hand's MJCF file (metres, as MuJoCo's units are).
+      objects: object id -> :class:`ObjectModel`, or -> a list of (k, 3) vertex arrays
+        (the convex pieces, in the units that ``scale`` turns into metres).
+      object_id: (n,) which object each grasp holds. scale: a number or (n,).
+      object_pose: (7,) or (n, 7) the object's pose in the world (x, y, z, qw, qx, qy, qz).
+      postures: (n, nj) joint positions in ``joint_names`` order, or a list of dicts
+        joint name -> position (every joint of ``joint_names`` given).
+      wrist_pose: (7,) or (n, 7), the pose in the world of the hand file's world frame
+        (default: the identity: the hand stays where its file puts it).
+      joint_names: the dataset's hand joints (default: the file's hinge and slide joints,
+        in its order).
+
+    Raises:
+      ValueError: naming the argument (and the grasp) that is malformed.
+    """
+    import pathlib as _p
+
+    from jaxgrasp.datasets._dexgraspbench import hand_joint_names
+
+    hand_xml = _p.Path(hand_xml)
+    if not hand_xml.is_file():
+        raise ValueError(f"hand_xml: no file {hand_xml}")
+    names = tuple(joint_names) if joint_names is not None else hand_joint_names(hand_xml)
+    known = set(hand_joint_names(hand_xml))
+    unknown = [j for j in names if j not in known]
+    if unknown:
+        raise ValueError(f"joint_names: {unknown[0]!r} is not a hinge or slide joint of "
+                         f"{hand_xml.name}")
+    models = {k: v if isinstance(v, ObjectModel) else
+              ObjectModel(str(k), tuple(np.asarray(p, float).reshape(-1, 3) for p in v),
+                          f"{k} (given)") for k, v in objects.items()}
+    ids = np.asarray(object_id, dtype=object).reshape(-1)
+    n = len(ids)
+    missing = [str(k) for k in ids if k not in models]
+    if missing:
+        raise ValueError(f"object_id: {missing[0]!r} is not a key of objects")
+    if isinstance(postures, (list, tuple)) and postures and isinstance(postures[0], dict):
+        rows = []
+        for i, d in enumerate(postures):
+            extra = sorted(set(d) - set(names))
+            if extra or len(d) != len(names):
+                absent = sorted(set(names) - set(d))
+                raise ValueError(f"postures[{i}]: " + (f"unknown joint {extra[0]!r}" if extra
+                                 else f"no value for joint {absent[0]!r}"))
+            rows.append([float(d[j]) for j in names])
+        q = np.asarray(rows, float)
+    else:
+        q = np.asarray(postures, float)
+    if q.shape != (n, len(names)) or not np.all(np.isfinite(q)):
+        raise ValueError(f"postures: expected finite ({n}, {len(names)}) joint positions, got "
+                         f"shape {q.shape}")
+    s = np.broadcast_to(np.asarray(scale, float), (n,))
+    if not np.all(s > 0):
+        raise ValueError(f"scale: expected positive factors, got {scale}")
+
+    def poses(x, what):
+        x = np.broadcast_to(np.asarray(x, float), (n, 7))
+        return np.array([check_pose(p, f"{what}[{i}]") for i, p in enumerate(x)]).reshape(n, 7)
+
+    obj = poses(object_pose, "object_pose")
+    wrist = poses([0, 0, 0, 1, 0, 0, 0] if wrist_pose is None else wrist_pose, "wrist_pose")
+    return GraspSet(dataset=dataset, hand_xml=hand_xml, joint_names=names, stages=("grasp",),
+                    objects=models, object_id=ids, scale=s.copy(), object_pose=obj,
+                    wrist_pose={"grasp": wrist}, postures={"grasp": q},
+                    source=np.array([f"{dataset}#{i}" for i in range(n)], dtype=object),
+                    error=np.full(n, "", dtype=object))

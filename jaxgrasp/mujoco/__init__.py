@@ -8,6 +8,11 @@ contact points and inward normals, the hand Jacobian of the contact points restr
 hand's joints, the actuation matrix S from the actuator transmissions and the joint equality
 couplings, the joint stiffness, and the object's weight as the external wrench.
 
+Grasps of the field's datasets (:mod:`jaxgrasp.datasets`) get their scene
+(:func:`dataset_scene`: the user's hand MJCF and an object of many convex pieces), their
+contacts at a stored posture as a Grasp (:func:`stored_grasp`) and DexGraspBench's
+evaluation (:func:`bench_replay`, settings :class:`BenchSettings`).
+
 Everything here runs once per grasp on the host (NumPy and MuJoCo's C library); the measures
 (:func:`jaxgrasp.pcr`, :func:`jaxgrasp.pgr`) then run in JAX. Units are MuJoCo's: metres,
 kilograms, newtons (so ``QualityParams`` forces are in N). See ``docs/mujoco.md``.
@@ -33,6 +38,10 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
         "pip install \".[mujoco]\""
     ) from err
 
+from jaxgrasp.mujoco._datasets import (
+    BENCH_DIRECTIONS, BenchSettings, DatasetScene, Replay, StoredContacts, bench_replay,
+    build_scene as dataset_scene, dataset_grasps, scene_for, set_state, stored_grasp,
+)
 from jaxgrasp.mujoco._extract import (
     SimGrasps, actuation_matrix, contact_jacobian, equality_rows, grasp_from_sim,
     grasps_from_sim, hand_contacts, joint_stiffness,
@@ -47,6 +56,17 @@ from jaxgrasp.mujoco._replay import (
 from jaxgrasp.mujoco._simulate import GraspObject, PoseInfo, simulate_grasp
 
 __all__ = [
+    "BENCH_DIRECTIONS",
+    "BenchSettings",
+    "DatasetScene",
+    "Replay",
+    "StoredContacts",
+    "bench_replay",
+    "dataset_grasps",
+    "dataset_scene",
+    "scene_for",
+    "set_state",
+    "stored_grasp",
     "DEFAULT_CONTACT_STIFFNESS",
     "DEFAULT_JOINT_STIFFNESS",
     "DIRECTION_NAMES",

@@ -144,6 +144,9 @@ def _strip_to_joints(spec, joint_names) -> "mujoco.MjsBody":
     for j in list(spec.joints):
         if j.name in gone:
             spec.delete(j)
+    for k, a in enumerate(spec.actuators):  # the hand's actuators are found by name
+        if not a.name:
+            a.name = f"actuator_{k}"
     roots = list(spec.worldbody.bodies)
     if len(roots) != 1:
         raise ValueError(f"hand_xml: expected one body below the world body, found "
@@ -433,3 +436,72 @@ def scene_for(grasps, i: int, settings: BenchSettings = BenchSettings()) -> Data
     _SCENE_OBJECTS[key] = obj
     return _cached_scene(str(grasps.hand_xml), tuple(grasps.joint_names), key,
                          float(grasps.scale[i]), settings)
+
+
+def dataset_grasps(grasps, *, stage: str = "grasp", margin: float = 0.002,
+                   contact_stiffness=DEFAULT_CONTACT_STIFFNESS, progress: bool = False):
+    """Every row of a :class:`jaxgrasp.datasets.GraspSet` as the arrays of a jaxgrasp
+    database (:mod:`jaxgrasp.db` layout), in row order: the Grasp of the row's ``stage``
+    posture (:func:`stored_grasp`), padded to the largest contact count.
+
+    A row that was not read, or whose hand touches the object nowhere, keeps its place as a
+    row without contacts (``mask`` all False, scored INFEASIBLE, quality 0); ``object_id`` is
+    the row's source file. Returns (arrays, reasons): reasons[i] is "" or why row i has no
+    contacts.
+    """
+    import jax
+
+    from jaxgrasp import db
+
+    if stage not in grasps.stages:
+        raise ValueError(f"stage: expected one of {grasps.stages}, got {stage!r}")
+    found, reasons = [], []
+    rows = range(len(grasps))
+    if progress:
+        from tqdm import tqdm
+
+        rows = tqdm(rows, desc="contacts", unit="grasp", file=__import__("sys").stderr)
+    for i in rows:
+        if not grasps.ok[i]:
+            found.append(None)
+            reasons.append(grasps.error[i])
+            continue
+        scene = scene_for(grasps, i)
+        set_state(scene, grasps.wrist_pose[stage][i], grasps.postures[stage][i],
+                  grasps.object_pose[i])
+        arrays, *_ = grasp_arrays(scene, margin=margin)
+        found.append(arrays)
+        reasons.append("" if arrays is not None else f"no contact within {margin:g} m")
+    good = [a for a in found if a is not None]
+    if not good:
+        raise ValueError("grasps: no row has a contact: nothing to score")
+    return padded_arrays(found, list(grasps.source), contact_stiffness), reasons
+
+
+def padded_arrays(found, object_ids, contact_stiffness=DEFAULT_CONTACT_STIFFNESS) -> dict:
+    """The database arrays (:mod:`jaxgrasp.db` layout) of per-row :func:`grasp_arrays` dicts
+    (None: a row without contacts), padded in NumPy to the largest contact count as
+    :func:`jaxgrasp.stack` pads (a padded contact at the centre, normal ``PAD_NORMAL``, zero
+    Jacobian rows, unit stiffness, never real)."""
+    from jaxgrasp._grasp import PAD_NORMAL
+
+    good = [a for a in found if a is not None]
+    n, nc = len(found), max(len(a["points"]) for a in good)
+    nq, nz = good[0]["S"].shape
+    out = dict(points=np.zeros((n, nc, 3)), normals=np.tile(PAD_NORMAL, (n, nc, 1)),
+               mask=np.zeros((n, nc), bool), J=np.zeros((n, 3 * nc, nq)),
+               S=np.tile(good[0]["S"], (n, 1, 1)), Kq=np.tile(good[0]["Kq"], (n, 1, 1)),
+               Kz=np.tile(np.eye(nz), (n, 1, 1)), center=np.zeros((n, 3)), w=np.zeros((n, 6)),
+               contact_stiffness=np.ones((n, nc, 3)),
+               object_id=np.asarray([str(x) for x in object_ids]))
+    for i, a in enumerate(found):
+        if a is None:
+            continue
+        k = len(a["points"])
+        out["points"][i] = a["center"]
+        out["points"][i, :k], out["normals"][i, :k] = a["points"], a["normals"]
+        out["mask"][i, :k] = True
+        out["J"][i, : 3 * k] = a["J"]
+        out["S"][i], out["Kq"][i], out["center"][i], out["w"][i] = a["S"], a["Kq"], a["center"], a["w"]
+        out["contact_stiffness"][i, :k] = contact_stiffness
+    return out

@@ -14,7 +14,12 @@ from jaxgrasp._io import atomic_path
 from jaxgrasp._result import Status
 
 #: the ``method`` of a run: PCR, or one of :func:`jaxgrasp.pgr`'s (their one list)
-METHODS = ("pcr",) + PGR_METHODS
+#: the classical measures, computed in closed form (no search, no states, no counts):
+#: the Ferrari-Canny L1 epsilon, sigma_min(G), the isotropy index (jaxgrasp.measures)
+MEASURE_METHODS = ("fc_l1", "sigma_min_G", "isotropy")
+#: the methods before these are the robustness measures (PCR, and the PGR's searches)
+OTHER_METHODS = ("pcr",) + MEASURE_METHODS
+METHODS = ("pcr",) + PGR_METHODS + MEASURE_METHODS
 #: statuses whose rows have no contact states (no feasible configuration, or a grasp that
 #: could not be scored: the engine's states are stand-ins) and whose rows have no
 #: configuration counts either (stand-in grasps); such fields are left empty
@@ -84,6 +89,7 @@ def layout(f, key, n, nc, n_chunks, lam, object_id):
 
     f.attrs["format"] = FORMAT
     f.attrs["run"] = key
+    f.attrs["jaxgrasp_version"] = _version()
     f.create_dataset("value", data=np.full(n, np.nan))
     f.create_dataset("status", data=np.full(n, -1, np.int32))
     f.create_dataset("states", data=np.zeros((n, nc), np.int8))
@@ -233,7 +239,31 @@ def has_counts(status) -> np.ndarray:
     return ~np.isin(np.asarray(status), np.asarray(NO_COUNTS, np.int32))
 
 
+def _version() -> str:
+    from jaxgrasp import __version__
+
+    return __version__
+
+
+def provenance(res) -> dict:
+    """What made a results file: the jaxgrasp version and the run's options (method, h,
+    convention, chunk, the parameters' defaults, lam, the database)."""
+    return {"jaxgrasp_version": _version(), "run": res.get("run", {})}
+
+
+def write_provenance(res, out) -> pathlib.Path:
+    """``OUT.json`` beside a CSV output (a CSV has no room for it), atomically."""
+    side = out.with_name(out.name + ".json")
+    with atomic_path(side) as tmp:
+        pathlib.Path(tmp).write_text(json.dumps(provenance(res), indent=1, sort_keys=True) + "\n")
+    return side
+
+
 def _count_or_none(res, name, j):
+    """A row's configuration count, None where it has none (a row without counts, or a
+    closed-form measure, which searches no configuration)."""
+    if res.get("run", {}).get("method") in MEASURE_METHODS:
+        return None
     return int(res[name][j]) if has_counts(res["status"][j]) else None
 
 
@@ -248,8 +278,10 @@ def write_parquet(ckpt, out):
                for k in ("n_configurations", "n_solved")}}
     if "object_id" in res:
         cols["object_id"] = list(res["object_id"])
+    table = pa.table(cols).replace_schema_metadata(
+        {k: json.dumps(v) for k, v in provenance(res).items()})
     with atomic_path(out) as tmp:
-        pa.parquet.write_table(pa.table(cols), tmp)
+        pa.parquet.write_table(table, tmp)
 
 
 def write_csv(ckpt, out):
@@ -268,11 +300,12 @@ def write_csv(ckpt, out):
             row = [int(i), repr(float(res["value"][j])), int(res["status"][j]),
                    _status_name(res["status"][j]), _states_text(res["states"][j]), *counts]
             w.writerow(row + ([res["object_id"][j]] if has_id else []))
+    write_provenance(res, out)
 
 
 def output_path(out, method, chunk) -> pathlib.Path:
     """Check the options that need no database; returns ``out`` as a path."""
-    check_method(method, others=("pcr",))
+    check_method(method, others=OTHER_METHODS)
     check_chunk(chunk)
     out = pathlib.Path(out)
     if out.suffix not in SUFFIXES:

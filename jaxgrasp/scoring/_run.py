@@ -13,7 +13,8 @@ import numpy as np
 from jaxgrasp._checks import check_h, check_method, n_devices
 from jaxgrasp._params import DEFAULTS, check_param_rules
 from jaxgrasp.scoring._files import (
-    OutputExistsError, ResumeError, ScoreInterrupted, checkpoint_of, create, has_counts,
+    MEASURE_METHODS, OTHER_METHODS, OutputExistsError, ResumeError, ScoreInterrupted,
+    checkpoint_of, create, has_counts,
     has_states, is_table, output_path, part_attr, run_key, write_csv, write_parquet,
 )
 from jaxgrasp.scoring._stop import ctrl_c, in_background
@@ -73,6 +74,8 @@ class _Job:
         """The measure in words, as the demo names it."""
         if self.method == "pcr":
             return "PCR"
+        if self.method in MEASURE_METHODS:
+            return self.method
         return f"PGR {self.method}" + (f" (h={self.h})" if self.method == "h2" else "")
 
 
@@ -94,7 +97,7 @@ def job_of(db_path, method, h, convention, chunk, params, lam) -> _Job:
     defaults = checked_defaults(params)
     data = dbmod.read(db_path)
     # no allow_large here: its message offers only the heuristics
-    check_method(method, data.nc, allow_large=None, others=("pcr",))
+    check_method(method, data.nc, allow_large=None, others=OTHER_METHODS)
     if method == "h2":
         check_h(h, data.nc)
     stored = data.params()
@@ -172,11 +175,50 @@ def _launch(job, x: _Inputs, devices):
     import jaxgrasp
 
     m = jnp.asarray(x.mask)
+    if job.method in MEASURE_METHODS:
+        return measure_result(job.method, x.grasps, np.asarray(x.params.mu)[:, 0], x.mask,
+                              job.lam)
     if job.method == "pcr":
         return jaxgrasp.pcr(x.grasps, x.params, convention=job.convention, devices=devices,
                             contact_mask=m)
     return jaxgrasp.pgr(x.grasps, x.params, method=job.method, h=job.h,
                         convention=job.convention, devices=devices, contact_mask=m)
+
+
+@dataclasses.dataclass(frozen=True)
+class MeasureResult:
+    """A chunk of a closed-form measure, in the fields a results file stores: the value, a
+    status (CONVERGED: computed; INFEASIBLE: 0, no force closure or rank G < 6; NONFINITE: a
+    non-finite input), no states, no counts, no forces (NaN)."""
+
+    value: np.ndarray
+    status: np.ndarray
+    states: np.ndarray
+    n_configurations: np.ndarray
+    n_solved: np.ndarray
+    lam: np.ndarray
+
+
+def measure_result(method, grasps, mu, mask, lam: bool) -> MeasureResult:
+    """``method`` of :data:`MEASURE_METHODS` over a chunk's grasps (``mu`` per grasp for
+    the Ferrari-Canny epsilon, with its default 8 cone edges)."""
+    from jaxgrasp import measures
+    from jaxgrasp._result import Status
+
+    if method == "fc_l1":
+        value = np.asarray(measures.ferrari_canny(grasps, mu, norm="L1", contact_mask=mask),
+                           float)
+    elif method == "sigma_min_G":
+        value = np.asarray(measures.sigma_min_G(grasps, contact_mask=mask), float)
+    else:
+        value = np.asarray(measures.isotropy_index(grasps, contact_mask=mask), float)
+    finite = np.isfinite(value) & np.all(np.isfinite(np.asarray(grasps.points)), axis=(-2, -1))
+    status = np.where(~finite, Status.NONFINITE,
+                      np.where(value > 0, Status.CONVERGED, Status.INFEASIBLE)).astype(np.int32)
+    n, nc = mask.shape
+    zeros = np.zeros(n, np.int64)
+    return MeasureResult(np.where(finite, value, np.nan), status, np.zeros((n, nc), np.int8),
+                         zeros, zeros, np.full((n, 3 * nc), np.nan))
 
 
 def _scored_chunks(job, start, n, todo, devices, stop):
