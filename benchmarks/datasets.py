@@ -33,7 +33,8 @@ import _prediction  # noqa: E402
 MARGIN = 0.002
 # DexGraspBench's q1 takes fingertip contacts within 5 mm, with half the friction
 Q1_MARGIN, Q1_FRICTION_FACTOR = 0.005, 0.5
-MU = 0.6  # the replay's friction
+# the friction of each dataset's replay: DexGraspBench's 0.6, DexGraspNet's 3.0
+MU = {"dexgraspbench": 0.6, "dexgraspnet": 3.0}
 EXACT_MAX_NC = 12  # exact PGR up to 3^12 configurations a grasp, H2 above
 LEVER = 0.05  # m: a contact's force limit is the servo's torque limit over 5 cm
 MEASURES = ("pcr", "pgr", "pgr_h2", "fc_l1", "q1_dgb", "sigma_min_G", "isotropy", "nc")
@@ -56,6 +57,17 @@ def _worker_init(specs):
     _SETS = {name: _read(name, path, limit) for name, path, limit in specs}
 
 
+def _scene(name, gs, i):
+    """The scene of a row as its dataset's replay builds it (its servos set Kq and S)."""
+    if name == "dexgraspnet":
+        from jaxgrasp.mujoco import _dexgraspnet as N
+
+        return N.dexgraspnet_scene_for(gs, i)
+    from jaxgrasp.mujoco import _datasets as D
+
+    return D.scene_for(gs, i)
+
+
 def _replay_rows(task):
     """One object-and-scale group of rows (a worker process): contacts, tip contacts for
     q1 and the replay, as NumPy."""
@@ -66,7 +78,7 @@ def _replay_rows(task):
     out = []
     for i in rows:
         t0 = time.perf_counter()
-        scene = D.scene_for(gs, i)
+        scene = _scene(name, gs, i)
         stage = "grasp"
         D.set_state(scene, gs.wrist_pose[stage][i], gs.postures[stage][i], gs.object_pose[i])
         arrays, bodies, n_raw, pen = D.grasp_arrays(scene, margin=MARGIN)
@@ -74,6 +86,7 @@ def _replay_rows(task):
         tips = [c for c in ho if scene.model.body(c[0]).name.endswith("distal")
                 and abs(c[1]) <= Q1_MARGIN]
         tip = D.merge_per_body(tips)[:2] if tips else None
+        q1 = q1_dgb(tip, MU[name])
         if name == "dexgraspbench":
             rep = D.bench_replay(scene, {s: gs.wrist_pose[s][i] for s in gs.stages},
                                  {s: gs.postures[s][i] for s in gs.stages}, gs.object_pose[i])
@@ -82,7 +95,7 @@ def _replay_rows(task):
 
             rep = N.dexgraspnet_replay(scene, gs.wrist_pose[stage][i], gs.postures[stage][i],
                                        gs.object_pose[i])
-        out.append(dict(i=i, arrays=arrays, bodies=bodies, n_raw=n_raw, pen=pen, tip=tip,
+        out.append(dict(i=i, arrays=arrays, bodies=bodies, n_raw=n_raw, pen=pen, q1=q1,
                         replay=rep, seconds=time.perf_counter() - t0))
     return name, out
 
@@ -115,7 +128,7 @@ def _status_names(r):
     return np.array([jg.Status(int(x)).name for x in np.asarray(r.status)])
 
 
-def score_all(grasps, fmax, weight, progress):
+def score_all(grasps, fmax, weight, mu, progress):
     """{measure: (values, statuses or None)} over ``grasps`` (NumPy dicts), each measure in
     batched calls: PCR and PGR H2 one padded call each, PGR exact one padded call over the
     grasps with at most EXACT_MAX_NC contacts (H2 above)."""
@@ -128,7 +141,8 @@ def score_all(grasps, fmax, weight, progress):
     nc = np.array([g.nc for g in gs])
     out = {m: (np.full(n, np.nan), np.full(n, "", dtype=object)) for m in WITH_STATUS}
     method = np.where(nc <= EXACT_MAX_NC, "exact", "h2").astype(object)
-    params = lambda idx: jg.QualityParams(mu=MU, fmin=0.01 * weight[idx][:, None],  # noqa: E731
+    params = lambda idx: jg.QualityParams(mu=mu[idx][:, None],  # noqa: E731
+                                          fmin=0.01 * weight[idx][:, None],
                                           fmax=fmax[idx][:, None])
     timings = {}
     with progress(n, "scoring") as bar:
@@ -155,8 +169,8 @@ def score_all(grasps, fmax, weight, progress):
         bar.update(n)
         timings["pgr_exact"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out["fc_l1"] = (np.array([float(measures.ferrari_canny(g, MU, norm="L1")) for g in gs]),
-                        None)
+        out["fc_l1"] = (np.asarray(measures.ferrari_canny(batch, mu, norm="L1",
+                                                          contact_mask=mask), float), None)
         timings["fc_l1"] = time.perf_counter() - t0
         out["sigma_min_G"] = (np.asarray(measures.sigma_min_G(batch, contact_mask=mask)), None)
         out["isotropy"] = (np.asarray(measures.isotropy_index(batch, contact_mask=mask)), None)
@@ -165,22 +179,92 @@ def score_all(grasps, fmax, weight, progress):
     return out, timings
 
 
-def q1_dgb(tip) -> float:
-    """DexGraspBench's q1 (``src/task/eval_func/fc_metric/q1.py``) restated, as an epsilon
-    (their file reports 2 - epsilon): the Ferrari-Canny L1 epsilon of the fingertip contacts
-    with half the friction and 8 cone edges, moments about the contacts' centroid scaled by
-    the inverse of the contacts' mean distance to it; 0 without force closure."""
-    import jaxgrasp as jg
-    from jaxgrasp import measures
+def _normal_frame(n) -> np.ndarray:
+    """(3, 3) columns: the normal, then DexGraspBench's tangent (y, or z where the normal is
+    within 0.99 of y, made orthogonal) and their cross product."""
+    base = np.array([0.0, 0.0, 1.0]) if abs(n[1]) > 0.99 else np.array([0.0, 1.0, 0.0])
+    t = base - (base @ n) * n
+    t /= max(np.linalg.norm(t), 1e-12)
+    return np.stack([n, t, np.cross(n, t)], axis=1)
+
+
+def q1_dgb(tip, mu: float, edges: int = 8) -> float:
+    """DexGraspBench's q1 (``src/task/eval_func/fc_metric/q1.py``), restated as an epsilon
+    (their file reports 2 - epsilon): the fingertip contacts within 5 mm merged per body,
+    ``edges`` cone edges of half the replay's friction, moments about the contacts' centroid
+    over their mean distance to it; the L1 hull of the primitive wrenches and the origin,
+    epsilon its smallest facet distance from the origin (0 when the origin is a vertex, i.e.
+    outside the primitives' hull, or when qhull fails)."""
+    from scipy.spatial import ConvexHull, QhullError
 
     if tip is None:
         return 0.0
     p, nrm = tip
-    c = p.mean(axis=0)
-    scale = 1.0 / (np.linalg.norm(p - c, axis=1).mean() + 1e-6)
-    g = jg.make_grasp(p, nrm, np.zeros((3 * len(p), 1)), np.ones((1, 1)), center=c)
-    return float(measures.ferrari_canny(g, Q1_FRICTION_FACTOR * MU, norm="L1", n_edges=8,
-                                        torque_scale=scale))
+    rel = p - p.mean(axis=0)
+    rel = rel / (np.linalg.norm(rel, axis=1).mean() + 1e-6)
+    a = 2 * np.pi * np.arange(edges) / edges
+    f = np.stack([np.ones(edges), Q1_FRICTION_FACTOR * mu * np.sin(a),
+                  Q1_FRICTION_FACTOR * mu * np.cos(a)], axis=1)  # (edges, 3) in the frame
+    wrenches = []
+    for pi, ni in zip(rel, nrm):
+        R = _normal_frame(ni / np.linalg.norm(ni))
+        G = np.vstack([R, np.cross(pi, R.T).T])  # (6, 3): force and moment of each axis
+        wrenches.append(f @ G.T)
+    pts = np.vstack(wrenches + [np.zeros((1, 6))])
+    try:
+        eq = ConvexHull(pts).equations
+    except (QhullError, ValueError):
+        return 0.0
+    return float(min(2.0, np.min(np.abs(eq[:, 6]) / np.linalg.norm(eq[:, :6], axis=1))))
+
+
+def end_to_end(specs, fmax_of, progress) -> dict:
+    """Seconds of scoring every dataset end to end in this process, its programs compiled:
+    reading, contacts at the grasp posture, PCR, PGR H2 and Ferrari-Canny L1, in batched
+    calls as :func:`score_all` makes them (the same padded shapes: nothing compiles)."""
+    import jaxgrasp as jg
+    from jaxgrasp import measures
+
+    t = {"read": 0.0, "contacts": 0.0}
+    found, fmax, weight, mu = [], [], [], []
+    for name, path, limit in specs:
+        t0 = time.perf_counter()
+        gs = _read(name, path, limit)
+        t["read"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        from jaxgrasp.mujoco import _datasets as D
+
+        for i in np.flatnonzero(gs.ok):
+            scene = _scene(name, gs, i)
+            D.set_state(scene, gs.wrist_pose["grasp"][i], gs.postures["grasp"][i],
+                        gs.object_pose[i])
+            a, *_ = D.grasp_arrays(scene, margin=MARGIN)
+            if a is not None and len(a["points"]) >= 2:
+                found.append(a)
+                fmax.append(fmax_of[name])
+                weight.append(float(np.linalg.norm(a["w"][:3])))
+                mu.append(MU[name])
+        t["contacts"] += time.perf_counter() - t0
+    fmax, weight, mu = map(np.array, (fmax, weight, mu))
+    t0 = time.perf_counter()
+    from jaxgrasp.mujoco._datasets import padded_arrays
+
+    arrays = padded_arrays(found, [""] * len(found))
+    batch = jg.make_grasp(**{k: arrays[k] for k in ("points", "normals", "J", "S", "Kq",
+                                                     "center", "w", "contact_stiffness")})
+    mask = arrays["mask"]
+    params = jg.QualityParams(mu=mu[:, None], fmin=0.01 * weight[:, None], fmax=fmax[:, None])
+    t["batch"] = time.perf_counter() - t0
+    for what, fn in (("pcr", lambda: jg.pcr(batch, params, contact_mask=mask).value),
+                     ("pgr_h2", lambda: jg.pgr(batch, params, method="h2", h=3,
+                                               contact_mask=mask).value),
+                     ("fc_l1", lambda: measures.ferrari_canny(batch, mu, norm="L1",
+                                                              contact_mask=mask))):
+        t0 = time.perf_counter()
+        np.asarray(fn())
+        t[what] = time.perf_counter() - t0
+    t["grasps"] = len(found)
+    return t
 
 
 def _bar(total, what):
@@ -201,6 +285,16 @@ def servo_fmax(gs) -> float:
     lim = m.actuator_forcelimited.astype(bool)
     torque = np.abs(m.actuator_forcerange[lim, 1])
     return float(np.median(torque) if torque.size else 1.0) / LEVER
+
+
+def _fc_line(rows, name) -> str:
+    """A table row: how our Ferrari-Canny L1 and DexGraspBench's q1 rank the same grasps."""
+    pairs = np.array([(float(r["fc_l1"]), float(r["q1_dgb"])) for r in rows
+                      if r["dataset"] == name and r.get("fc_l1") not in (None, "")
+                      and r.get("q1_dgb") not in (None, "")]).reshape(-1, 2)
+    rho = _prediction.spearman(pairs[:, 0], pairs[:, 1]) if len(pairs) > 2 else float("nan")
+    return (f"| {name} | {len(pairs)} | {rho:.3f} | {int(np.sum(pairs[:, 0] > 0))} | "
+            f"{int(np.sum(pairs[:, 1] > 0))} |")
 
 
 def main(argv=None) -> int:
@@ -233,7 +327,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     replays = replay_all(sets, specs, args.workers, _bar)
     t_replay = time.perf_counter() - t0
-    rows, grasps, fmax, weight, where = [], [], [], [], []
+    rows, grasps, fmax, weight, mus, where = [], [], [], [], [], []
     for name, gs in sets.items():
         fm = servo_fmax(gs)
         for i in range(len(gs)):
@@ -244,16 +338,18 @@ def main(argv=None) -> int:
                 rep = r["replay"]
                 row.update(success=int(rep.success), reason=rep.reason,
                            displacement=rep.displacement, rotation=rep.rotation,
-                           bodies=" ".join(r["bodies"]), q1_dgb=q1_dgb(r["tip"]),
+                           bodies=" ".join(r["bodies"]), q1_dgb=r["q1"],
                            nc=0 if r["arrays"] is None else len(r["arrays"]["points"]))
                 if r["arrays"] is not None and len(r["arrays"]["points"]) >= 2:
                     where.append(len(rows))
                     grasps.append(r["arrays"])
                     fmax.append(fm)
+                    mus.append(MU[name])
                     weight.append(float(np.linalg.norm(r["arrays"]["w"][:3])))
             rows.append(row)
+    fmax_of = {name: servo_fmax(gs) for name, gs in sets.items()}
     t0 = time.perf_counter()
-    scores, timings = score_all(grasps, np.array(fmax), np.array(weight), _bar)
+    scores, timings = score_all(grasps, np.array(fmax), np.array(weight), np.array(mus), _bar)
     t_score = time.perf_counter() - t0
     for m, (values, status) in scores.items():
         for k, at in enumerate(where):
@@ -266,8 +362,10 @@ def main(argv=None) -> int:
                 row.setdefault(m, 0.0 if m != "nc" else row["nc"])
             for m in WITH_STATUS:
                 row[f"{m}_status"] = "FEWER_THAN_2_CONTACTS"
+    e2e = end_to_end(specs, fmax_of, _bar)
     _prediction.write_rows(args.out / "datasets.csv", rows, COLUMNS)
     seconds = [r["seconds"] for per in replays.values() for r in per.values()]
+    n_exact = int(sum(1 for r in rows if r.get("pgr_method") == "exact"))
     n_scored = len(grasps)
     lines = [
         "# The datasets as they are: replay and measures",
@@ -281,7 +379,19 @@ def main(argv=None) -> int:
         f"process), scoring {t_score:.1f} s for {n_scored} grasps (compilation included): "
         + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()) + ".",
         "",
+        f"Scoring end to end in one process, its programs compiled (reading, contacts, PCR, "
+        f"PGR H2, Ferrari-Canny L1 of {e2e['grasps']} grasps): "
+        f"{e2e['grasps'] / sum(v for k, v in e2e.items() if k != 'grasps'):.0f} grasps/s ("
+        + ", ".join(f"{k} {v:.2f} s" for k, v in e2e.items() if k != "grasps")
+        + f"); PGR exact, compilation included: {n_exact / timings['pgr_exact']:.1f} grasps/s "
+        f"({n_exact} grasps of at most {EXACT_MAX_NC} contacts in {timings['pgr_exact']:.1f} s).",
+        "",
         _prediction.report(rows, [m for m in MEASURES], n_boot=args.boot),
+        "## Our Ferrari-Canny L1 beside DexGraspBench's q1",
+        "",
+        "| dataset | grasps | Spearman rho (fc_l1, q1_dgb) | fc_l1 > 0 | q1_dgb > 0 |",
+        "|---|---:|---:|---:|---:|",
+        *[_fc_line(rows, name) for name in sets],
     ]
     text = "\n".join(lines) + "\n"
     tmp = args.out / ".datasets.md.tmp"

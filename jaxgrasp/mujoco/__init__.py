@@ -11,7 +11,9 @@ couplings, the joint stiffness, and the object's weight as the external wrench.
 Grasps of the field's datasets (:mod:`jaxgrasp.datasets`) get their scene
 (:func:`dataset_scene`: the user's hand MJCF and an object of many convex pieces), their
 contacts at a stored posture as a Grasp (:func:`stored_grasp`) and DexGraspBench's
-evaluation (:func:`bench_replay`, settings :class:`BenchSettings`).
+evaluation (:func:`bench_replay`, settings :class:`BenchSettings`), and DexGraspNet's test
+replayed (:func:`dexgraspnet_replay` in :func:`dexgraspnet_scene`, settings
+:class:`DexGraspNetSettings`).
 
 Everything here runs once per grasp on the host (NumPy and MuJoCo's C library); the measures
 (:func:`jaxgrasp.pcr`, :func:`jaxgrasp.pgr`) then run in JAX. Units are MuJoCo's: metres,
@@ -42,6 +44,10 @@ from jaxgrasp.mujoco._datasets import (
     BENCH_DIRECTIONS, BenchSettings, DatasetScene, Replay, StoredContacts, bench_replay,
     build_scene as dataset_scene, dataset_grasps, scene_for, set_state, stored_grasp,
 )
+from jaxgrasp.mujoco._dexgraspnet import (
+    DGN_DIRECTIONS, DexGraspNetSettings, dexgraspnet_replay, dexgraspnet_scene,
+    dexgraspnet_scene_for, pressed_posture,
+)
 from jaxgrasp.mujoco._extract import (
     SimGrasps, actuation_matrix, contact_jacobian, equality_rows, grasp_from_sim,
     grasps_from_sim, hand_contacts, joint_stiffness,
@@ -67,6 +73,12 @@ __all__ = [
     "scene_for",
     "set_state",
     "stored_grasp",
+    "DGN_DIRECTIONS",
+    "DexGraspNetSettings",
+    "dexgraspnet_replay",
+    "dexgraspnet_scene",
+    "dexgraspnet_scene_for",
+    "pressed_posture",
     "DEFAULT_CONTACT_STIFFNESS",
     "DEFAULT_JOINT_STIFFNESS",
     "DIRECTION_NAMES",

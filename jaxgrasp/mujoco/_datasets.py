@@ -86,6 +86,7 @@ class DatasetScene:
         controls of a posture, ``ctrl = ctrl_map @ q`` (a position servo's target is its
         actuator length).
       hand_bodies: (nbody,) bool, the hand's bodies.
+      memo: results that depend on the model alone, computed once.
     """
 
     hand: SimHand
@@ -97,6 +98,8 @@ class DatasetScene:
     qpos_adr: np.ndarray
     ctrl_map: np.ndarray
     hand_bodies: np.ndarray
+    # what depends on the model only (the actuation of a posture-free transmission)
+    memo: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
 
 def _quat_mul(a, b) -> np.ndarray:
@@ -226,9 +229,9 @@ def _object_geoms(scene) -> np.ndarray:
 
 
 def scene_contacts(scene: DatasetScene, margin: float = 0.0):
-    """The hand-object and hand-hand contacts of the current state within ``margin`` (m) of
-    touching (the object's geoms get ``margin`` as margin and gap, so these contacts exert no
-    force, and are set back after).
+    """The hand-object and hand-hand contacts of the current positions within ``margin`` (m)
+    of touching (the object's geoms get ``margin`` as margin and gap, so these contacts exert
+    no force, and are set back after).
 
     Returns:
       ``(hand_object, hand_hand)``: ``hand_object`` a list of (hand body id, distance,
@@ -239,7 +242,10 @@ def scene_contacts(scene: DatasetScene, margin: float = 0.0):
     m.geom_margin[geoms] = margin
     m.geom_gap[geoms] = margin
     try:
-        mujoco.mj_forward(m, d)
+        # the collision stage alone: data's contacts are the query's until the next forward
+        # or step, which recomputes them with the margins set back
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
         ho, hh = [], []
         for c in d.contact[: d.ncon]:
             b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
@@ -253,7 +259,6 @@ def scene_contacts(scene: DatasetScene, margin: float = 0.0):
     finally:
         m.geom_margin[geoms] = 0.0
         m.geom_gap[geoms] = 0.0
-        mujoco.mj_forward(m, d)
     return ho, hh
 
 
@@ -287,6 +292,41 @@ class StoredContacts:
     penetration: float
 
 
+def _posture_free(model) -> bool:
+    """Whether the actuators' moment arms and the joint couplings are the same in every
+    posture: joint actuators and tendon actuators of fixed tendons, and no joint or tendon
+    equality (whose polynomial slope changes with the posture)."""
+    kinds = {int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)}
+    for a in range(model.nu):
+        t = int(model.actuator_trntype[a])
+        if t in kinds:
+            continue
+        if t != int(mujoco.mjtTrn.mjTRN_TENDON):
+            return False
+        k = model.actuator_trnid[a, 0]
+        adr, num = model.tendon_adr[k], model.tendon_num[k]
+        if np.any(model.wrap_type[adr: adr + num] != int(mujoco.mjtWrap.mjWRAP_JOINT)):
+            return False
+    couplings = (int(mujoco.mjtEq.mjEQ_JOINT), int(mujoco.mjtEq.mjEQ_TENDON))
+    return not np.isin(model.eq_type, couplings).any()
+
+
+def actuation(scene: DatasetScene, default_joint_stiffness: float = DEFAULT_JOINT_STIFFNESS):
+    """(Kq, S) of the scene's current posture (:func:`joint_stiffness`,
+    :func:`actuation_matrix`), computed once per scene where they do not depend on the
+    posture (:func:`_posture_free`)."""
+    m, d = scene.model, scene.data
+    key = ("actuation", float(default_joint_stiffness))
+    if key in scene.memo:
+        return scene.memo[key]
+    mujoco.mj_fwdPosition(m, d)  # the moment arms and couplings of this posture
+    Kq = joint_stiffness(m, scene.hand, default_joint_stiffness, d)
+    out = Kq, actuation_matrix(m, d, scene.hand, Kq)
+    if _posture_free(m):
+        scene.memo[key] = out
+    return out
+
+
 def grasp_arrays(scene: DatasetScene, *, margin: float = 0.002,
                  default_joint_stiffness: float = DEFAULT_JOINT_STIFFNESS,
                  gravity=(0.0, 0.0, -9.81)):
@@ -304,10 +344,11 @@ def grasp_arrays(scene: DatasetScene, *, margin: float = 0.002,
     points, normals, bodies, n_raw = merge_per_body(ho)
     m, d = scene.model, scene.data
     hand = scene.hand
-    Kq = joint_stiffness(m, hand, default_joint_stiffness, d)
+    Kq, S = actuation(scene, default_joint_stiffness)
+    mujoco.mj_comPos(m, d)  # mj_jac's inputs beside the kinematics
     arrays = dict(points=points, normals=normals,
                   J=contact_jacobian(m, d, points, bodies, hand.dof_adr),
-                  S=actuation_matrix(m, d, hand, Kq), Kq=Kq, center=d.xipos[scene.oid].copy(),
+                  S=S, Kq=Kq, center=d.xipos[scene.oid].copy(),
                   w=np.r_[float(m.body_subtreemass[scene.oid]) * np.asarray(gravity, float),
                           np.zeros(3)])
     return arrays, tuple(m.body(int(b)).name for b in bodies), n_raw, pen
