@@ -190,6 +190,9 @@ def _score(args) -> int:
     launch = _distributed.launch_options(args.distributed, args.coordinator,
                                          args.num_processes, args.process_id)
     params = {k: getattr(args, k) for k in PARAMS}
+    if args.format == "db" and os.path.isdir(args.db):
+        raise ValueError(f"DB: {args.db} is a folder, not a database file; for a dataset "
+                         "folder pass --format dexgraspbench or --format dexgraspnet")
     if args.format != "db":
         args.db = _dataset_db(args)
     options = dict(method=args.method, h=args.h, convention=args.convention, chunk=args.chunk,
@@ -241,7 +244,12 @@ def _dataset_db(args) -> str:
         raise ValueError(f"format: {args.format} needs the mujoco extra ({err})") from None
     from jaxgrasp import db
 
-    grasps = datasets.read(args.db, format=args.format)
+    try:
+        grasps = datasets.read(args.db, format=args.format)
+    except (ValueError, FileNotFoundError) as err:
+        # the readers name their argument "root": on the command line it is DB
+        text = str(err).removeprefix("root: ")
+        raise ValueError(f"DB (--format {args.format}): {text}") from None
     arrays, reasons = _datasets.dataset_grasps(grasps, margin=args.margin,
                                                progress=not args.quiet)
     bad = [e for e in grasps.error if e]

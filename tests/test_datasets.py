@@ -267,4 +267,7 @@ def test_score_takes_a_dataset_folder_row_for_row(bench, scene, tmp_path, capsys
     assert "the first unreadable: " in err and "2.npy: missing field 'obj_scale'" in err
     rc = main(["score", str(tmp_path / "none"), "--out", str(tmp_path / "x.csv"), *opts])
     assert rc == 2
-    assert "root: expected a DexGraspBench folder" in capsys.readouterr().err
+    assert "DB (--format dexgraspbench): expected a DexGraspBench folder" in capsys.readouterr().err
+    assert main(["score", str(bench), "--out", str(tmp_path / "y.csv")]) == 2
+    assert "is a folder, not a database file; for a dataset folder pass --format" in \
+        capsys.readouterr().err
