@@ -162,7 +162,9 @@ def score_all(grasps, fmax, weight, mu, progress):
         sel = np.flatnonzero(method == "exact")
         if sel.size:
             b, m = jg.stack([gs[i] for i in sel])
-            r = jg.pgr(b, params(sel), method="exact", contact_mask=m)
+            # one device: XLA aborts a two-device program whose devices reach their
+            # all-reduce more than 40 s apart, as uneven exact searches of 11-12 contacts do
+            r = jg.pgr(b, params(sel), method="exact", contact_mask=m, devices=1)
             out["pgr"][0][sel], out["pgr"][1][sel] = np.asarray(r.value), _status_names(r)
         rest = np.flatnonzero(method != "exact")
         out["pgr"][0][rest], out["pgr"][1][rest] = out["pgr_h2"][0][rest], out["pgr_h2"][1][rest]

@@ -229,6 +229,7 @@ def test_pickled_grasp_files_are_plain_dicts(bench):
     assert pickle.dumps(1)  # the files are pickles: the module doc says to read trusted ones
 
 
+@pytest.mark.slow
 def test_score_takes_a_dataset_folder_row_for_row(bench, scene, tmp_path, capsys):
     """`jaxgrasp score --format dexgraspbench`: one results row per grasp file in the
     dataset's order, unreadable and contactless files scored 0 (INFEASIBLE) without stopping
