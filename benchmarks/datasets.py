@@ -128,7 +128,7 @@ def _status_names(r):
     return np.array([jg.Status(int(x)).name for x in np.asarray(r.status)])
 
 
-def score_all(grasps, fmax, weight, mu, progress):
+def score_all(grasps, fmax, weight, mu, progress, exact_max_nc: int = EXACT_MAX_NC):
     """{measure: (values, statuses or None)} over ``grasps`` (NumPy dicts), each measure in
     batched calls: PCR and PGR H2 one padded call each, PGR exact one padded call over the
     grasps with at most EXACT_MAX_NC contacts (H2 above)."""
@@ -140,7 +140,7 @@ def score_all(grasps, fmax, weight, mu, progress):
     gs = [jg.make_grasp(**a) for a in grasps]
     nc = np.array([g.nc for g in gs])
     out = {m: (np.full(n, np.nan), np.full(n, "", dtype=object)) for m in WITH_STATUS}
-    method = np.where(nc <= EXACT_MAX_NC, "exact", "h2").astype(object)
+    method = np.where(nc <= exact_max_nc, "exact", "h2").astype(object)
     params = lambda idx: jg.QualityParams(mu=mu[idx][:, None],  # noqa: E731
                                           fmin=0.01 * weight[idx][:, None],
                                           fmax=fmax[idx][:, None])
@@ -308,6 +308,8 @@ def main(argv=None) -> int:
                     help="the first N grasps of each dataset (by object, then file)")
     ap.add_argument("--workers", type=int, default=2, help="replay processes (default 2)")
     ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    ap.add_argument("--exact-max-nc", type=int, default=EXACT_MAX_NC,
+                    help=f"exact PGR up to this many contacts, H2 above (default {EXACT_MAX_NC})")
     args = ap.parse_args(argv)
     specs = [(n, str(p), args.limit) for n, p in
              (("dexgraspbench", args.dexgraspbench), ("dexgraspnet", args.dexgraspnet))
@@ -351,7 +353,8 @@ def main(argv=None) -> int:
             rows.append(row)
     fmax_of = {name: servo_fmax(gs) for name, gs in sets.items()}
     t0 = time.perf_counter()
-    scores, timings = score_all(grasps, np.array(fmax), np.array(weight), np.array(mus), _bar)
+    scores, timings = score_all(grasps, np.array(fmax), np.array(weight), np.array(mus), _bar,
+                                args.exact_max_nc)
     t_score = time.perf_counter() - t0
     for m, (values, status) in scores.items():
         for k, at in enumerate(where):
@@ -386,7 +389,7 @@ def main(argv=None) -> int:
         f"{e2e['grasps'] / sum(v for k, v in e2e.items() if k != 'grasps'):.0f} grasps/s ("
         + ", ".join(f"{k} {v:.2f} s" for k, v in e2e.items() if k != "grasps")
         + f"); PGR exact, compilation included: {n_exact / timings['pgr_exact']:.1f} grasps/s "
-        f"({n_exact} grasps of at most {EXACT_MAX_NC} contacts in {timings['pgr_exact']:.1f} s).",
+        f"({n_exact} grasps of at most {args.exact_max_nc} contacts in {timings['pgr_exact']:.1f} s).",
         "",
         _prediction.report(rows, [m for m in MEASURES], n_boot=args.boot),
         "## Our Ferrari-Canny L1 beside DexGraspBench's q1",
