@@ -164,7 +164,11 @@ def test_merge_to_tables_and_refusals(small_db, tmp_path, capsys):
     code, err = merge(out)
     assert code == 0, err
     assert out.read_text() == single.read_text()
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["res.csv", "single.csv", "stale"]
+    # each CSV with its provenance beside it (the version and the run's options)
+    assert sorted(x.name for x in tmp_path.iterdir()) == [
+        "res.csv", "res.csv.json", "single.csv", "single.csv.json", "stale"]
+    assert (json.loads((tmp_path / "res.csv.json").read_text())
+            == json.loads((tmp_path / "single.csv.json").read_text()))
     many = tmp_path / "many.h5"  # more processes than chunks: the last ones get no rows
     for i in range(10):
         scoring.score_part(small_db, many, process_index=i, process_count=10, **opts)
