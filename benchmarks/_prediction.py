@@ -251,6 +251,16 @@ def _cells(rows: Iterable[Mapping], columns: Sequence[str]) -> list[list[str]]:
     return out
 
 
+def _names(values, what: str, kind: str) -> list:
+    """``values`` as a list of unique strings; ValueError naming ``what`` otherwise."""
+    values = list(values)
+    if not values or not all(isinstance(v, str) for v in values):
+        raise ValueError(f"{what}: expected a non-empty list of {kind}, got {values!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{what}: expected unique names, got {values!r}")
+    return values
+
+
 def write_rows(path, rows: Iterable[Mapping], columns: Sequence[str]) -> None:
     """Write ``rows`` to the CSV file ``path`` under the header ``columns``, atomically.
 
@@ -263,11 +273,7 @@ def write_rows(path, rows: Iterable[Mapping], columns: Sequence[str]) -> None:
         rows: dicts keyed by column names; a missing key or None is an empty cell, NaN too.
         columns: the header, unique strings.
     """
-    columns = list(columns)
-    if not columns or not all(isinstance(c, str) for c in columns):
-        raise ValueError(f"columns: expected a non-empty list of strings, got {columns!r}")
-    if len(set(columns)) != len(columns):
-        raise ValueError(f"columns: expected unique names, got {columns!r}")
+    columns = _names(columns, "columns", "strings")
     cells = _cells(rows, columns)
     path = pathlib.Path(path)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
@@ -431,11 +437,7 @@ def report(rows: Sequence[Mapping], measures: Sequence[str], *, n_boot: int = 20
     Returns:
         The Markdown text.
     """
-    measures = list(measures)
-    if not measures or not all(isinstance(m, str) for m in measures):
-        raise ValueError(f"measures: expected a non-empty list of names, got {measures!r}")
-    if len(set(measures)) != len(measures):
-        raise ValueError(f"measures: expected unique names, got {measures!r}")
+    measures = _names(measures, "measures", "names")
     parsed = _parse(rows, measures)
     lines = ["# Grasp-quality measures as predictors of replay success", "",
              "AUC: the probability that a held grasp scores above a failed one (ties count "
