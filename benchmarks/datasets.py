@@ -4,11 +4,14 @@ measure in batched calls, and replayed in MuJoCo; then how well each measure pre
 replay's outcome.
 
     python benchmarks/datasets.py --dexgraspbench PATH --dexgraspnet PATH --out DIR \\
-        [--limit N] [--workers K]
+        [--limit N] [--workers K] [--exact-max-nc 12] [--resume]
 
 Writes ``DIR/datasets.csv`` (one row per grasp) and ``DIR/datasets.md`` (success rates per
 dataset and object; per measure the ROC AUC for predicting success with a 95 % bootstrap
-interval, and Spearman's rho; the measures ranked). Either path may be left out. See
+interval, and Spearman's rho; the measures ranked). Either path may be left out. The
+replays are kept in ``DIR/replays.pkl`` and each bucket of exact searches in
+``DIR/exact_ncK.pkl`` as they finish: ``--resume`` reuses those of a run with the same
+inputs, options and jaxgrasp version. See
 ``docs/datasets.md`` for the model choices.
 """
 
@@ -36,6 +39,7 @@ Q1_MARGIN, Q1_FRICTION_FACTOR = 0.005, 0.5
 # the friction of each dataset's replay: DexGraspBench's 0.6, DexGraspNet's 3.0
 MU = {"dexgraspbench": 0.6, "dexgraspnet": 3.0}
 EXACT_MAX_NC = 12  # exact PGR up to 3^12 configurations a grasp, H2 above
+EXACT_BUCKETS = (8, 9, 10, 11, 12, 13, 14, 15)  # upper contact counts of the exact calls
 LEVER = 0.05  # m: a contact's force limit is the servo's torque limit over 5 cm
 MEASURES = ("pcr", "pgr", "pgr_h2", "fc_l1", "q1_dgb", "sigma_min_G", "isotropy", "nc")
 WITH_STATUS = ("pcr", "pgr", "pgr_h2")
@@ -50,6 +54,28 @@ def _read(name, path, limit):
 
     gs = datasets.read(path, format=name)
     return gs if limit is None else gs.select(slice(0, limit))
+
+
+def _keep(path, key, value) -> None:
+    """Pickle (key, value) to ``path`` atomically: an interrupted write leaves the old file."""
+    import pickle
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump((key, value), f)
+    os.replace(tmp, path)
+
+
+def _load(path, key):
+    """The value :func:`_keep` wrote to ``path`` under the same key, else None."""
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            stored, value = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError):
+        return None
+    return value if stored == key else None
 
 
 def _worker_init(specs):
@@ -128,10 +154,12 @@ def _status_names(r):
     return np.array([jg.Status(int(x)).name for x in np.asarray(r.status)])
 
 
-def score_all(grasps, fmax, weight, mu, progress, exact_max_nc: int = EXACT_MAX_NC):
+def score_all(grasps, fmax, weight, mu, progress, exact_max_nc: int = EXACT_MAX_NC,
+              exact_cache=None):
     """{measure: (values, statuses or None)} over ``grasps`` (NumPy dicts), each measure in
-    batched calls: PCR and PGR H2 one padded call each, PGR exact one padded call over the
-    grasps with at most EXACT_MAX_NC contacts (H2 above)."""
+    batched calls: PCR and PGR H2 one padded call each, PGR exact one padded call per bucket
+    of contact counts up to ``exact_max_nc`` (H2 above). ``exact_cache(bucket, rows[,
+    result])`` reads (one argument pair) or keeps (three) a bucket's exact results."""
     import jax.numpy as jnp
 
     import jaxgrasp as jg
@@ -157,18 +185,32 @@ def score_all(grasps, fmax, weight, mu, progress, exact_max_nc: int = EXACT_MAX_
         out["pgr_h2"][0][:], out["pgr_h2"][1][:] = np.asarray(r.value), _status_names(r)
         timings["pgr_h2"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        # one padded call (padded contacts are detached in every configuration and cost
-        # the search almost nothing), so one compiled program whatever the counts
-        sel = np.flatnonzero(method == "exact")
-        if sel.size:
-            b, m = jg.stack([gs[i] for i in sel])
-            # one device: XLA aborts a two-device program whose devices reach their
-            # all-reduce more than 40 s apart, as uneven exact searches of 11-12 contacts do
-            r = jg.pgr(b, params(sel), method="exact", contact_mask=m, devices=1)
-            out["pgr"][0][sel], out["pgr"][1][sel] = np.asarray(r.value), _status_names(r)
+        # one padded call per bucket of contact counts (EXACT_BUCKETS): a grasp padded to
+        # far more contacts than it has pays for the padded search's larger rounds
+        sel_all = np.flatnonzero(method == "exact")
+        lo = 0
+        for hi in EXACT_BUCKETS:
+            sel = sel_all[(nc[sel_all] > lo) & (nc[sel_all] <= min(hi, exact_max_nc))]
+            lo_prev, lo = lo + 1, hi
+            if not sel.size:
+                continue
+            cached = exact_cache(hi, sel) if exact_cache else None
+            t1 = time.perf_counter()
+            if cached is None:
+                b, m = jg.stack([gs[i] for i in sel])
+                # one device: XLA aborts a two-device program whose devices reach their
+                # all-reduce more than 40 s apart, as uneven exact searches of 11-12
+                # contacts do
+                r = jg.pgr(b, params(sel), method="exact", contact_mask=m, devices=1)
+                cached = (np.asarray(r.value), _status_names(r))
+                if exact_cache:
+                    exact_cache(hi, sel, cached)
+            out["pgr"][0][sel], out["pgr"][1][sel] = cached
+            timings[f"exact_nc{lo_prev}-{min(hi, exact_max_nc)}"] = time.perf_counter() - t1
+            bar.update(sel.size)
         rest = np.flatnonzero(method != "exact")
         out["pgr"][0][rest], out["pgr"][1][rest] = out["pgr_h2"][0][rest], out["pgr_h2"][1][rest]
-        bar.update(n)
+        bar.update(n - sel_all.size)
         timings["pgr_exact"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         out["fc_l1"] = (np.asarray(measures.ferrari_canny(batch, mu, norm="L1",
@@ -310,6 +352,9 @@ def main(argv=None) -> int:
     ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
     ap.add_argument("--exact-max-nc", type=int, default=EXACT_MAX_NC,
                     help=f"exact PGR up to this many contacts, H2 above (default {EXACT_MAX_NC})")
+    ap.add_argument("--resume", action="store_true",
+                    help="reuse DIR/replays.pkl and the exact results of an interrupted run "
+                         "with the same inputs")
     args = ap.parse_args(argv)
     specs = [(n, str(p), args.limit) for n, p in
              (("dexgraspbench", args.dexgraspbench), ("dexgraspnet", args.dexgraspnet))
@@ -329,7 +374,15 @@ def main(argv=None) -> int:
     sets = {n: _read(n, p, lim) for n, p, lim in specs}
     t_read = time.perf_counter() - t0
     t0 = time.perf_counter()
-    replays = replay_all(sets, specs, args.workers, _bar)
+    key = dict(specs=[(n, str(pathlib.Path(p).resolve()), lim) for n, p, lim in specs],
+               margin=MARGIN, q1=(Q1_MARGIN, Q1_FRICTION_FACTOR), mu=MU,
+               exact_max_nc=args.exact_max_nc, version=jg.__version__)
+    replays = _load(args.out / "replays.pkl", key) if args.resume else None
+    if replays is None:
+        replays = replay_all(sets, specs, args.workers, _bar)
+        _keep(args.out / "replays.pkl", key, replays)
+    else:
+        print(f"--resume: the replays of {args.out / 'replays.pkl'}", file=sys.stderr)
     t_replay = time.perf_counter() - t0
     rows, grasps, fmax, weight, mus, where = [], [], [], [], [], []
     for name, gs in sets.items():
@@ -353,8 +406,15 @@ def main(argv=None) -> int:
             rows.append(row)
     fmax_of = {name: servo_fmax(gs) for name, gs in sets.items()}
     t0 = time.perf_counter()
+
+    def exact_cache(bucket, rows, result=None):
+        path = args.out / f"exact_nc{bucket}.pkl"
+        if result is not None:
+            return _keep(path, dict(key, rows=rows.tolist()), result)
+        return _load(path, dict(key, rows=rows.tolist())) if args.resume else None
+
     scores, timings = score_all(grasps, np.array(fmax), np.array(weight), np.array(mus), _bar,
-                                args.exact_max_nc)
+                                args.exact_max_nc, exact_cache)
     t_score = time.perf_counter() - t0
     for m, (values, status) in scores.items():
         for k, at in enumerate(where):
