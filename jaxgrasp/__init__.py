@@ -6,6 +6,7 @@ from jaxgrasp._grasp import Grasp, contact_frames, grasp_matrix, make_grasp
 from jaxgrasp._prepare import stack
 from jaxgrasp._result import QualityResult, SmoothResult, Status
 from jaxgrasp._smooth import all_configurations
+from jaxgrasp._squeeze import Squeeze, squeeze
 from jaxgrasp.quality import (
     EXACT_NC_LIMIT,
     SMOOTH_NC_LIMIT,
@@ -29,6 +30,7 @@ __all__ = [
     "QualityResult",
     "SMOOTH_NC_LIMIT",
     "SmoothResult",
+    "Squeeze",
     "Status",
     "all_configurations",
     "configuration_quality",
@@ -47,6 +49,7 @@ __all__ = [
     "quality",
     "process_shard",
     "setup",
+    "squeeze",
     "stack",
     "validate",
 ]

@@ -24,6 +24,7 @@ class Status(enum.IntEnum):
     UNCONVERGED_CANDIDATES = 5  #: PGR: some feasible candidate did not converge
     INVALID = 6  #: a zero or clearly non-unit normal, negative contact stiffness, or a Kq
     #: clearly not symmetric or with a non-positive diagonal (see ``jaxgrasp.validate``)
+    INEXACT = 7  #: squeeze: the command reproduces the forces only to more than 1e-9
 
 
 class Solution(NamedTuple):

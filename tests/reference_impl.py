@@ -91,6 +91,31 @@ def configuration_problem(points, normals, center, J, S, stiffness, Kq, Kz, w, s
     return (reduced, world, info, E.shape[1]), E.shape[1], True
 
 
+def force_map(grasp_np: dict, states, convention="paper", rtol=1e-9):
+    """``(P_m, lam0)`` of one configuration in world coordinates, dense: the contact-force
+    change per synergy change ``P_m = (I - G_K^R G_C) K J_C X S`` (stiff synergies, Y = I)
+    and the particular force ``-G_K^R w``; zeros where the configuration is infeasible."""
+    a = grasp_np
+    nc, nz = len(a["points"]), a["S"].shape[1]
+    G = grasp_matrix(a["points"], a["center"])
+    cols, ks, info = selection(a["normals"], a["stiffness"], states, convention)
+    m = len(cols)
+    if m < 6:
+        return np.zeros((3 * nc, nz)), np.zeros(3 * nc)
+    Bsel = np.zeros((3 * nc, m))
+    for i, s, start in info:
+        width = 3 if s == 1 else 1
+        Bsel[3 * i:3 * i + 3, start:start + width] = np.column_stack(cols[start:start + width])
+    Gc, Jc, K = G @ Bsel, Bsel.T @ a["J"], np.diag(ks)
+    sv = np.linalg.svd(K @ Gc.T, compute_uv=False)
+    if sv[-1] <= rtol * sv[0]:
+        return np.zeros((3 * nc, nz)), np.zeros(3 * nc)
+    GKR = K @ Gc.T @ np.linalg.inv(Gc @ K @ Gc.T)
+    Pq = (np.eye(m) - GKR @ Gc) @ K @ Jc
+    X = np.linalg.inv(Jc.T @ Pq + a["Kq"]) @ a["Kq"]
+    return Bsel @ Pq @ X @ a["S"], -Bsel @ GKR @ a["w"]
+
+
 def barrier(s, k):
     if s < -k:
         return 1.0 / (2 * s * s)
