@@ -52,9 +52,11 @@ class Squeeze:
       lam0: (..., 3 nc) the particular force ``-G_K^R w`` of the result's configuration.
       residual: ``|P_m dz - (lam* - lam0)| / |lam*|``.
       rank: the rank of P_m counted in the least-norm solve.
-      status: int, a :class:`jaxgrasp.Status`: CONVERGED when the result converged and the
-        residual is at most ``RESIDUAL_TOL``; INEXACT when the residual is larger; the
-        result's own status otherwise (INFEASIBLE, NONFINITE and INVALID give NaN fields).
+      status: int, a :class:`jaxgrasp.Status` of the command: CONVERGED when the residual
+        is at most ``RESIDUAL_TOL``, INEXACT when it is larger; a result that is INFEASIBLE,
+        NONFINITE or INVALID gives NaN fields and its status. Whether ``lam*`` is the
+        optimum is the result's own status (a MAX_STEPS result's forces are reproduced
+        all the same).
     """
 
     dz: np.ndarray
@@ -178,8 +180,7 @@ def squeeze(grasp: Grasp, result: QualityResult, params: QualityParams | None = 
     tau = np.einsum("nkq,nk->nq", Jm, lam)
     status = np.where(
         ~usable, np.where(status_in == Status.CONVERGED, Status.NONFINITE, status_in),
-        np.where(status_in != Status.CONVERGED, status_in,
-                 np.where(residual <= RESIDUAL_TOL, Status.CONVERGED, Status.INEXACT)))
+        np.where(residual <= RESIDUAL_TOL, Status.CONVERGED, Status.INEXACT))
     nan = lambda x: np.where(usable.reshape((n,) + (1,) * (x.ndim - 1)), x, np.nan)  # noqa: E731
     shape = lambda x: x.reshape(batch + x.shape[1:])  # noqa: E731
     return Squeeze(dz=shape(nan(dz)), dq=shape(nan(dq)), tau=shape(nan(tau)),

@@ -55,6 +55,9 @@ from jaxgrasp.mujoco._extract import (
 from jaxgrasp.mujoco._presets import (
     DEFAULT_CONTACT_STIFFNESS, DEFAULT_JOINT_STIFFNESS, HAND_NAMES, SimHand, load_hand,
 )
+from jaxgrasp.mujoco._squeeze import (
+    Controls, body_contact_forces, contact_fmax, squeeze_controls,
+)
 from jaxgrasp.mujoco._replay import (
     DIRECTION_NAMES, DIRECTIONS, HoldLevels, bounding_radius, grasps_from_qpos, hold_levels,
     stored_scene,
@@ -73,6 +76,10 @@ __all__ = [
     "scene_for",
     "set_state",
     "stored_grasp",
+    "Controls",
+    "body_contact_forces",
+    "contact_fmax",
+    "squeeze_controls",
     "DGN_DIRECTIONS",
     "DexGraspNetSettings",
     "dexgraspnet_replay",

@@ -407,12 +407,14 @@ def slerp(q0, q1, t: float) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def _interpolate(scene, settings, wrist_a, q_a, wrist_b, q_b) -> None:
+def _interpolate(scene, settings, wrist_a, q_a, wrist_b, q_b, ctrl_b=None) -> None:
     """Move the wrist and the controls from one stored stage to the next: ``interp_outer``
     targets, linear in the wrist's position and the controls and spherical in its
-    orientation, each held ``interp_inner`` steps."""
+    orientation, each held ``interp_inner`` steps; ``ctrl_b``: the controls to end at
+    instead of the posture ``q_b``'s."""
     m, d = scene.model, scene.data
-    ca, cb = scene.ctrl_map @ q_a, scene.ctrl_map @ q_b
+    ca = scene.ctrl_map @ q_a
+    cb = scene.ctrl_map @ q_b if ctrl_b is None else np.asarray(ctrl_b, float)
     wa, wb = np.asarray(wrist_a, float), np.asarray(wrist_b, float)
     n = settings.interp_outer
     for j in range(n):
@@ -426,9 +428,15 @@ def _interpolate(scene, settings, wrist_a, q_a, wrist_b, q_b) -> None:
 
 def bench_replay(scene: DatasetScene, wrist, postures, object_pose,
                  settings: BenchSettings = BenchSettings(), stages=("pregrasp", "grasp",
-                                                                    "squeeze")) -> Replay:
+                                                                    "squeeze"),
+                 squeeze_ctrl=None, on_settled=None) -> Replay:
     """DexGraspBench's evaluation of one grasp (the module doc): ``wrist`` and ``postures``
-    map each of ``stages`` to its (7,) wrist pose and (nj,) joint positions."""
+    map each of ``stages`` to its (7,) wrist pose and (nj,) joint positions.
+
+    ``squeeze_ctrl`` (nu,): the last stage ends at these controls instead of its posture's
+    (a :func:`squeeze_controls` command; the wrist still moves to the last stage's pose).
+    ``on_settled(scene)``: called once, in the first direction, after the stages and before
+    the push (e.g. to read the contact forces of the squeeze)."""
     first = stages[0]
     set_state(scene, wrist[first], postures[first], object_pose)
     ho, hh = scene_contacts(scene, 0.0)
@@ -442,7 +450,10 @@ def bench_replay(scene: DatasetScene, wrist, postures, object_pose,
     for k, direction in enumerate(BENCH_DIRECTIONS):
         set_state(scene, wrist[first], postures[first], object_pose)
         for a, b in zip(stages[:-1], stages[1:]):
-            _interpolate(scene, settings, wrist[a], postures[a], wrist[b], postures[b])
+            _interpolate(scene, settings, wrist[a], postures[a], wrist[b], postures[b],
+                         squeeze_ctrl if b == stages[-1] else None)
+        if on_settled is not None and k == 0:
+            on_settled(scene)
         d.xfrc_applied[scene.oid, :3] = settings.force_factor * settings.object_mass * direction
         for _ in range(settings.hold_chunks):
             mujoco.mj_step(m, d, settings.hold_chunk_steps)

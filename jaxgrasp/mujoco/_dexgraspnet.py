@@ -217,8 +217,14 @@ def _min_distance(scene: DatasetScene, reach: float) -> float:
     return min([np.inf] + [dist for _, dist, _, _ in contacts])
 
 
+#: s, how long a trial under ``squeeze_ctrl`` settles before its load (the pressed
+#: posture's trials start at rest at their targets)
+SQUEEZE_SETTLE = 0.4
+
+
 def dexgraspnet_replay(scene: DatasetScene, wrist_pose, posture, object_pose,
-                       settings: DexGraspNetSettings = DexGraspNetSettings()) -> Replay:
+                       settings: DexGraspNetSettings = DexGraspNetSettings(),
+                       squeeze_ctrl=None, on_settled=None) -> Replay:
     """DexGraspNet's simulation test of one grasp (the module doc).
 
     Args:
@@ -226,6 +232,11 @@ def dexgraspnet_replay(scene: DatasetScene, wrist_pose, posture, object_pose,
       wrist_pose: (7,) the hand file's world frame in the world (x, y, z, qw, qx, qy, qz).
       posture: (nj,) the stored joint angles, the scene's joint order.
       object_pose: (7,) the object's pose.
+      squeeze_ctrl: (nu,) controls to hold in every trial instead of the pressed
+        posture's (a :func:`squeeze_controls` command); each trial then starts at the
+        stored posture and settles under them for ``settle`` seconds before the load.
+      on_settled: called with the scene once, after the first trial's settling (only with
+        ``squeeze_ctrl``).
 
     Returns:
       The :class:`Replay`: success when the hand still touches the object (within
@@ -234,8 +245,9 @@ def dexgraspnet_replay(scene: DatasetScene, wrist_pose, posture, object_pose,
     """
     from jaxgrasp.mujoco._datasets import turn_deg
 
-    target = pressed_posture(scene, wrist_pose, posture, object_pose, settings)
     m, d = scene.model, scene.data
+    target = (pressed_posture(scene, wrist_pose, posture, object_pose, settings)
+              if squeeze_ctrl is None else np.asarray(posture, float))
     adr = m.jnt_qposadr[m.body_jntadr[scene.oid]]
     start = np.asarray(object_pose, float)
     mass = float(m.body_subtreemass[scene.oid])
@@ -244,6 +256,11 @@ def dexgraspnet_replay(scene: DatasetScene, wrist_pose, posture, object_pose,
     for k, direction in enumerate(DGN_DIRECTIONS):
         # their trials start at the pressed angles, driven towards them
         set_state(scene, wrist_pose, target, object_pose)
+        if squeeze_ctrl is not None:
+            d.ctrl[:] = squeeze_ctrl
+            mujoco.mj_step(m, d, int(round(SQUEEZE_SETTLE / m.opt.timestep)))
+            if on_settled is not None and k == 0:
+                on_settled(scene)
         d.xfrc_applied[scene.oid, :3] = mass * settings.gravity * direction
         mujoco.mj_step(m, d, steps)
         d.xfrc_applied[scene.oid] = 0.0
