@@ -56,6 +56,11 @@ def _read(name, path, limit):
     return gs if limit is None else gs.select(slice(0, limit))
 
 
+#: what the exact results depend on beside the replays' inputs (the keys of kept buckets)
+SCORING = dict(contact_stiffness="DEFAULT_CONTACT_STIFFNESS", fmin="0.01 weight",
+               fmax="servo_fmax")
+
+
 def _keep(path, key, value) -> None:
     """Pickle (key, value) to ``path`` atomically: an interrupted write leaves the old file."""
     import pickle
@@ -165,7 +170,10 @@ def score_all(grasps, fmax, weight, mu, progress, exact_max_nc: int = EXACT_MAX_
     import jaxgrasp as jg
     from jaxgrasp import measures
     n = len(grasps)
-    gs = [jg.make_grasp(**a) for a in grasps]
+    from jaxgrasp.mujoco import DEFAULT_CONTACT_STIFFNESS
+
+    # the contact stiffness `jaxgrasp score --format` gives a dataset's grasps
+    gs = [jg.make_grasp(**a, contact_stiffness=DEFAULT_CONTACT_STIFFNESS) for a in grasps]
     nc = np.array([g.nc for g in gs])
     out = {m: (np.full(n, np.nan), np.full(n, "", dtype=object)) for m in WITH_STATUS}
     method = np.where(nc <= exact_max_nc, "exact", "h2").astype(object)
@@ -410,8 +418,8 @@ def main(argv=None) -> int:
     def exact_cache(bucket, rows, result=None):
         path = args.out / f"exact_nc{bucket}.pkl"
         if result is not None:
-            return _keep(path, dict(key, rows=rows.tolist()), result)
-        return _load(path, dict(key, rows=rows.tolist())) if args.resume else None
+            return _keep(path, dict(key, rows=rows.tolist(), **SCORING), result)
+        return _load(path, dict(key, rows=rows.tolist(), **SCORING)) if args.resume else None
 
     scores, timings = score_all(grasps, np.array(fmax), np.array(weight), np.array(mus), _bar,
                                 args.exact_max_nc, exact_cache)

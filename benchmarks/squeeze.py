@@ -166,7 +166,12 @@ def plan(found):
         items = [it for it in items if it["arrays"] is not None]
         if not items:
             continue
-        gs = [jg.make_grasp(**it["arrays"]) for it in items]
+        from jaxgrasp.mujoco import DEFAULT_CONTACT_STIFFNESS
+
+        # the contact stiffness of every grasp taken from a scene (the squeeze's dz scales
+        # with it; the measures' values barely depend on it)
+        gs = [jg.make_grasp(**it["arrays"], contact_stiffness=DEFAULT_CONTACT_STIFFNESS)
+              for it in items]
         nc = np.array([g.nc for g in gs])
         batch, mask = jg.stack(gs)
         n, width = len(gs), batch.nc
