@@ -43,8 +43,9 @@ import _prediction  # noqa: E402
 import datasets as bd  # noqa: E402  (benchmarks/datasets.py: readers, scenes, margins)
 
 KINDS = ("dataset", "none", "pgr", "pcr", "uniform")
-#: exact PGR up to this many contacts (3^8 configurations a grasp), H2 above
-EXACT_MAX_NC = 8
+#: exact PGR up to this many contacts (3^9 configurations a grasp), H2 above, as in the
+#: committed run of benchmarks/datasets.py
+EXACT_MAX_NC = 9
 #: N, the least normal force a contact is planned with: a tenth of DexGraspBench's push
 #: (10 x 0.1 kg), fixed before any result was seen
 FMIN = 0.1

@@ -105,10 +105,11 @@ def _demo(args) -> int:
     for group in (names[:-1], names[-1:]) if quick else (names,):
         # daemon threads: Ctrl-C ends the command without waiting for a compilation
         threading.Thread(target=run_in_turn, args=(group,), daemon=True).start()
-    rows = []
+    rows, results = [], {}
     for name, _ in methods:
         start(name)
         r, dt = futures[name].result()
+        results[name] = r
         print(f" {dt:.1f} s", file=sys.stderr, flush=True)
         value, states, status = (np.asarray(x) for x in (r.value, r.states, r.status))
         counts = {k: np.asarray(getattr(r, f)) for k, f in (
@@ -150,6 +151,17 @@ def _demo(args) -> int:
         json.dump(rows, sys.stdout, indent=1, allow_nan=False)
         print()
     else:
+        # the command that realises the exact PGR's forces of the largest grasp
+        sq = jaxgrasp.squeeze(grasp, results["PGR exact"], params,
+                              convention=args.convention, contact_mask=mask)
+        last = len(ncs) - 1
+        dz = np.asarray(sq.dz[last])
+        print(f"squeeze (nc {ncs[last]}, PGR exact): dz = ["
+              + " ".join(f"{x:.4g}" for x in dz) + "] (synergy units), residual "
+              f"{float(sq.residual[last]):.1e}, {jaxgrasp.Status(int(sq.status[last])).name}"
+              if np.all(np.isfinite(dz)) else
+              f"squeeze (nc {ncs[last]}, PGR exact): none "
+              f"({jaxgrasp.Status(int(sq.status[last])).name})")
         print("states: 1 attached, 2 sliding, 3 detached (none for an INFEASIBLE, "
               "NONFINITE or INVALID result); solved: the configurations the search had to "
               "solve (the others are infeasible by counting or bounded below the best); "
