@@ -217,6 +217,19 @@ def spearman(scores, labels_or_values) -> float:
 # --- CSV tables ---------------------------------------------------------------------------
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else the platform's machine name."""
+    import platform
+
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def read_rows(path) -> list[dict]:
     """The rows of the CSV file ``path``, one dict of strings per row keyed by the header."""
     with open(path, newline="", encoding="utf-8") as f:

@@ -22,7 +22,6 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import pathlib
-import platform
 import sys
 import time
 
@@ -386,6 +385,7 @@ def main(argv=None) -> int:
                margin=MARGIN, q1=(Q1_MARGIN, Q1_FRICTION_FACTOR), mu=MU,
                exact_max_nc=args.exact_max_nc, version=jg.__version__)
     replays = _load(args.out / "replays.pkl", key) if args.resume else None
+    resumed = replays is not None
     if replays is None:
         replays = replay_all(sets, specs, args.workers, _bar)
         _keep(args.out / "replays.pkl", key, replays)
@@ -443,13 +443,16 @@ def main(argv=None) -> int:
     lines = [
         "# The datasets as they are: replay and measures",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+        f"Machine: {_prediction.cpu_name()}, {os.cpu_count()} cores; "
         f"`--workers {args.workers}`" + (f", `--limit {args.limit}`" if args.limit else "")
         + ".",
         "",
         f"Total {time.perf_counter() - t_start:.0f} s: reading {t_read:.1f} s, contacts and "
-        f"replay {t_replay:.0f} s ({np.median(seconds):.2f} s per grasp, median in one "
-        f"process), scoring {t_score:.1f} s for {n_scored} grasps (compilation included): "
+        + (f"replay kept from an earlier run (`--resume`; {np.median(seconds):.2f} s per "
+           "grasp there, median in one process)" if resumed else
+           f"replay {t_replay:.0f} s ({np.median(seconds):.2f} s per grasp, median in one "
+           "process)")
+        + f", scoring {t_score:.1f} s for {n_scored} grasps (compilation included): "
         + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()) + ".",
         "",
         f"Scoring end to end in one process, its programs compiled (reading, contacts, PCR, "

@@ -31,7 +31,6 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import pathlib
-import platform
 import sys
 import time
 
@@ -431,7 +430,7 @@ def main(argv=None) -> int:
                     row.update(res)
                 rows.append(row)
     _prediction.write_rows(args.out / "squeeze.csv", rows, COLUMNS)
-    header = [f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+    header = [f"Machine: {_prediction.cpu_name()}, {os.cpu_count()} cores; "
               f"`--workers {args.workers}`" + (f", `--limit {limit}`" if limit else "") + ".",
               "",
               f"Total {time.perf_counter() - t_start:.0f} s: contacts {t_contacts:.0f} s, "
