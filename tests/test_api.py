@@ -7,11 +7,11 @@ import jaxgrasp
 
 PUBLIC = [
     "EXACT_NC_LIMIT", "Grasp", "QualityParams", "QualityResult", "SMOOTH_NC_LIMIT",
-    "SmoothResult", "Status", "all_configurations", "configuration_quality", "contact_frames",
+    "SmoothResult", "Squeeze", "Status", "all_configurations", "configuration_quality", "contact_frames",
     "design", "enable_compilation_cache", "grasp_matrix", "hands", "internal_force_basis",
     "make_grasp", "measures", "objects",
     "pcr", "pgr",
-    "pgr_smooth", "process_shard", "quality", "setup", "stack", "validate",
+    "pgr_smooth", "process_shard", "quality", "setup", "squeeze", "stack", "validate",
 ]
 
 

@@ -127,3 +127,55 @@ def test_squeeze_benchmark_quick_on_the_miniature_folder(bench, tmp_path):  # no
     text = (tmp_path / "squeeze.md").read_text()
     assert "| pgr - dataset |" in text and "Model against the simulator" in text
     assert (tmp_path / "squeeze.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_squeeze_reproduces_the_forces_on_every_mujoco_hand():
+    """A simulated grasp of each built-in MuJoCo hand (its servos' Kq, its transmission's S,
+    the object's weight as w), PCR and PGR H2 in both conventions: the dense NumPy map
+    reproduces lam* - lam0 from dz to 1e-9, and the controls are the posture plus M dq."""
+    import reference_impl as ref
+
+    from jaxgrasp import mujoco as jgm
+
+    cases = {
+        "shadow": (jgm.GraspObject("sphere", (0.03,), mass=0.1, pos=(0.005, -0.045, 0.09)),
+                   {}),
+        "ability": (jgm.GraspObject("sphere", (0.02,), mass=0.05, pos=(-0.005, 0.045, 0.05)),
+                    dict(gravity=(0.0, -9.81, 0.0), gravity_frame="palm")),
+        "schunk_svh": (jgm.GraspObject("sphere", (0.02,), mass=0.05,
+                                       pos=(-0.01, 0.048, 0.125)),
+                       dict(gravity=(0.0, -9.81, 0.0), gravity_frame="palm")),
+    }
+    params = jg.QualityParams(mu=1.0, fmin=0.01, fmax=10.0)
+    checked = 0
+    for name, (obj, kw) in cases.items():
+        hand = jgm.load_hand(name)
+        g, info = jgm.grasp_from_sim(hand, obj, **kw)
+        if g is None or g.nc < 3:
+            continue
+        a = dict(points=np.asarray(g.points), normals=np.asarray(g.normals),
+                 center=np.asarray(g.center), J=np.asarray(g.J), S=np.asarray(g.S),
+                 stiffness=np.broadcast_to(np.asarray(g.contact_stiffness), (g.nc, 3)),
+                 Kq=np.asarray(g.Kq), Kz=np.asarray(g.Kz), w=np.asarray(g.w))
+        for convention in ("paper", "syngrasp"):
+            for r in (jg.pcr(g, params, convention=convention),
+                      jg.pgr(g, params, method="h2", h=3, convention=convention)):
+                if int(r.status) == jg.Status.INFEASIBLE:
+                    continue
+                sq = jg.squeeze(g, r, params, convention=convention)
+                assert int(sq.status) == jg.Status.CONVERGED, (name, convention, sq.residual)
+                Pm, lam0 = ref.force_map(a, np.asarray(r.states), convention)
+                lam = np.asarray(r.lam)
+                assert np.linalg.norm(Pm @ sq.dz - (lam - lam0)) <= 1e-9 * np.linalg.norm(lam)
+                checked += 1
+        c = squeeze_controls(hand, info.qpos, sq)
+        servo = c.position
+        assert c.ctrl.shape == (hand.nu,) and np.all(np.isfinite(c.ctrl))
+        # a servo's control moves by its actuator's share of dq (M S = I: dz itself)
+        free = servo & ~hand.model.actuator_ctrllimited.astype(bool)
+        base = squeeze_controls(hand, info.qpos, jg.Squeeze(**{
+            **sq.__dict__, "dq": np.zeros_like(sq.dq), "tau": np.zeros_like(sq.tau)}))
+        np.testing.assert_allclose((c.ctrl - base.ctrl)[free], sq.dz[free], atol=1e-9)
+    assert checked >= 6
