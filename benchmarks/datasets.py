@@ -348,8 +348,8 @@ def _fc_line(rows, name) -> str:
             f"{int(np.sum(pairs[:, 1] > 0))} |")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_dataset_arguments(ap) -> None:
+    """The options this benchmark and benchmarks/squeeze.py share."""
     ap.add_argument("--dexgraspbench", type=pathlib.Path, help="DexGraspBench checkout")
     ap.add_argument("--dexgraspnet", type=pathlib.Path, help="DexGraspNet checkout")
     ap.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
@@ -357,6 +357,11 @@ def main(argv=None) -> int:
                     help="the first N grasps of each dataset (by object, then file)")
     ap.add_argument("--workers", type=int, default=2, help="replay processes (default 2)")
     ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_dataset_arguments(ap)
     ap.add_argument("--exact-max-nc", type=int, default=EXACT_MAX_NC,
                     help=f"exact PGR up to this many contacts, H2 above (default {EXACT_MAX_NC})")
     ap.add_argument("--resume", action="store_true",

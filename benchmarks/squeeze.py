@@ -356,14 +356,8 @@ def figure(rows, datasets, path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dexgraspbench", type=pathlib.Path, help="DexGraspBench checkout")
-    ap.add_argument("--dexgraspnet", type=pathlib.Path, help="DexGraspNet checkout")
-    ap.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
-    ap.add_argument("--limit", type=int, default=None,
-                    help="the first N grasps of each dataset (by object, then file)")
-    ap.add_argument("--workers", type=int, default=2, help="replay processes (default 2)")
+    bd.add_dataset_arguments(ap)
     ap.add_argument("--quick", action="store_true", help=f"{QUICK} grasps of each dataset")
-    ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
     args = ap.parse_args(argv)
     if args.dexgraspbench is None:
         ap.error("--dexgraspbench PATH is required (the goal is measured on its grasps)")
