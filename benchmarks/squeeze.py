@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
 import multiprocessing
 import os
 import pathlib
@@ -90,8 +91,12 @@ def _replays(task):
         i = it["i"]
         scene = bd._scene(name, gs, i)
         res = {}
-        for kind in KINDS:
+        for kind in it["kinds"]:
             sq = it["squeeze"].get(kind)
+            if kind.startswith("pgr_x") and it["squeeze"].get("pgr") is not None:
+                f, base = float(kind[5:]), it["squeeze"]["pgr"]
+                sq = dataclasses.replace(base, dq=f * base.dq, tau=f * base.tau,
+                                         dz=f * base.dz, lam=f * base.lam)
             ctrl, clipped, limited, settled = None, 0, 0, {}
             if kind == "none":
                 ctrl = scene.ctrl_map @ np.asarray(gs.postures["grasp"][i], float)
@@ -119,7 +124,7 @@ def _replays(task):
                                            gs.postures["grasp"][i], gs.object_pose[i],
                                            squeeze_ctrl=ctrl, on_settled=keep)
             err = np.nan
-            if sq is not None and kind in ("pgr", "pcr"):
+            if sq is not None and (kind in ("pgr", "pcr") or kind.startswith("pgr_x")):
                 err = _force_error(it["bodies"], np.asarray(sq.lam), settled)
             res[kind] = dict(success=int(rep.success), reason=rep.reason,
                              displacement=rep.displacement, rotation=rep.rotation,
@@ -157,8 +162,6 @@ def _pool(specs, workers):
 def plan(found):
     """Score each dataset's grasps in batched calls and build every kind's Squeeze:
     ``{(dataset, row): {kind: Squeeze row}}`` plus the per-row PGR facts."""
-    import dataclasses
-
     import jaxgrasp as jg
 
     out, facts = {}, {}
@@ -276,7 +279,7 @@ def wilson(k, n):
     return c - h, c + h
 
 
-def report(rows, datasets, n_boot, header) -> str:
+def report(rows, datasets, n_boot, header, kinds=KINDS) -> str:
     lines = ["# From a score to a squeeze: replay success by squeeze", "", *header, ""]
     for name in datasets:
         rs = [r for r in rows if r["dataset"] == name]
@@ -285,7 +288,7 @@ def report(rows, datasets, n_boot, header) -> str:
         lines += [f"## {name}", "", "| squeeze | grasps | held | rate (%) | 95 % interval |"
                   " clipped controls (mean) | force-limited actuators (mean) |",
                   "|---|---:|---:|---:|---|---:|---:|"]
-        for kind in KINDS:
+        for kind in kinds:
             k = [r for r in rs if r["squeeze"] == kind and r.get("success") in (0, 1)]
             held = sum(r["success"] for r in k)
             lo, hi = wilson(held, len(k))
@@ -296,17 +299,17 @@ def report(rows, datasets, n_boot, header) -> str:
         lines += ["", "Paired differences in success (percentage points, the same grasps, "
                   f"95 % percentile bootstrap over grasps, {n_boot} resamples):", "",
                   "| kind - dataset | grasps | difference | 95 % interval |", "|---|---:|---:|---|"]
-        for kind in KINDS[1:]:
+        for kind in kinds[1:]:
             m, (lo, hi), n = paired(rs, kind, n_boot=n_boot)
             lines.append(f"| {kind} - dataset | {n} | {100 * m:+.1f} | "
                          f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |")
         m, (lo, hi), n = paired(rs, "pgr", base="uniform", n_boot=n_boot)
         lines.append(f"| pgr - uniform | {n} | {100 * m:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] |")
-        lines += ["", "Success per object:", "", "| object | " + " | ".join(KINDS) + " |",
-                  "|---|" + "---:|" * len(KINDS)]
+        lines += ["", "Success per object:", "", "| object | " + " | ".join(kinds) + " |",
+                  "|---|" + "---:|" * len(kinds)]
         for obj in dict.fromkeys(r["object"] for r in rs):
             cells = []
-            for kind in KINDS:
+            for kind in kinds:
                 k = [r for r in rs if r["object"] == obj and r["squeeze"] == kind
                      and r.get("success") in (0, 1)]
                 cells.append(f"{sum(r['success'] for r in k)}/{len(k)}")
@@ -314,7 +317,7 @@ def report(rows, datasets, n_boot, header) -> str:
         lines += ["", "Model against the simulator: after the squeeze settles (before the "
                   "push), `|F_sim - lambda*| / |lambda*|` over the contact bodies:", "",
                   "| squeeze | grasps | median | quartiles | below 0.5 |", "|---|---:|---:|---|---:|"]
-        for kind in ("pgr", "pcr"):
+        for kind in [k for k in kinds if k in ("pgr", "pcr") or k.startswith("pgr_x")]:
             e = np.array([r["force_error"] for r in rs if r["squeeze"] == kind
                           and np.isfinite(r.get("force_error", np.nan))])
             if e.size:
@@ -358,6 +361,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     bd.add_dataset_arguments(ap)
     ap.add_argument("--quick", action="store_true", help=f"{QUICK} grasps of each dataset")
+    ap.add_argument("--scales", default="",
+                    help="a diagnostic: also replay PGR's command scaled by these factors "
+                         "(comma-separated; kinds pgr_xF)")
     args = ap.parse_args(argv)
     if args.dexgraspbench is None:
         ap.error("--dexgraspbench PATH is required (the goal is measured on its grasps)")
@@ -368,6 +374,13 @@ def main(argv=None) -> int:
     if args.workers < 1:
         ap.error(f"--workers: expected at least 1, got {args.workers}")
     limit = QUICK if args.quick else args.limit
+    try:
+        scales = [float(x) for x in args.scales.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--scales: expected comma-separated factors, got {args.scales!r}")
+    if any(not (f > 0) for f in scales):
+        ap.error(f"--scales: expected positive factors, got {args.scales!r}")
+    kinds = KINDS + tuple(f"pgr_x{f:g}" for f in scales)
     specs = [(n, str(p), limit) for n, p in
              (("dexgraspbench", args.dexgraspbench), ("dexgraspnet", args.dexgraspnet))
              if p is not None]
@@ -390,7 +403,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         sqs, facts = plan(found)
         t_plan = time.perf_counter() - t0
-        items = {n: [dict(i=it["i"], bodies=it.get("bodies"),
+        items = {n: [dict(i=it["i"], bodies=it.get("bodies"), kinds=kinds,
                           squeeze=sqs.get((n, it["i"]), {})) for it in found[n]]
                  for n in found}
         t0 = time.perf_counter()
@@ -409,7 +422,7 @@ def main(argv=None) -> int:
     for name, gs in sets.items():
         for i in ok_rows(name, gs):
             f = facts.get((name, i))
-            for kind in KINDS:
+            for kind in kinds:
                 res = results[name].get(i, {}).get(kind)
                 row = dict(dataset=name, grasp=f"{name}/{i}", object=gs.object_id[i], index=i,
                            squeeze=kind, nc=None if f is None else f["nc"])
@@ -428,14 +441,14 @@ def main(argv=None) -> int:
               f"`--workers {args.workers}`" + (f", `--limit {limit}`" if limit else "") + ".",
               "",
               f"Total {time.perf_counter() - t_start:.0f} s: contacts {t_contacts:.0f} s, "
-              f"scoring and commands {t_plan:.0f} s, replays of {len(KINDS)} kinds "
+              f"scoring and commands {t_plan:.0f} s, replays of {len(kinds)} kinds "
               f"{t_replay:.0f} s.",
               "",
               f"QualityParams: mu = the replay's friction ({', '.join(f'{n} {bd.MU[n]}' for n in sets)}), "
               f"fmin = {FMIN} N, fmax per contact from the servos' force ranges "
               "(`jaxgrasp.mujoco.contact_fmax`), w = 0; PGR exact up to "
               f"{EXACT_MAX_NC} contacts, H2 (h = 3) above."]
-    text = report(rows, list(sets), args.boot, header)
+    text = report(rows, list(sets), args.boot, header, kinds)
     tmp = args.out / ".squeeze.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, args.out / "squeeze.md")
