@@ -276,7 +276,7 @@ def wilson(k, n):
     z, p = 1.96, k / n
     c = (p + z * z / (2 * n)) / (1 + z * z / n)
     h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return c - h, c + h
+    return max(0.0, c - h), min(1.0, c + h)
 
 
 def report(rows, datasets, n_boot, header, kinds=KINDS) -> str:
