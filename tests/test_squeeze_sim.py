@@ -111,11 +111,12 @@ def test_squeeze_benchmark_quick_on_the_miniature_folder(bench, tmp_path):  # no
     import squeeze as bench_squeeze
 
     assert bench_squeeze.main(["--dexgraspbench", str(bench), "--out", str(tmp_path),
-                               "--quick", "--workers", "1", "--boot", "200"]) == 0
+                               "--quick", "--workers", "1", "--boot", "200",
+                               "--scales", "0.5"]) == 0
     import _prediction
 
     rows = _prediction.read_rows(tmp_path / "squeeze.csv")
-    kinds = bench_squeeze.KINDS
+    kinds = bench_squeeze.KINDS + ("pgr_x0.5",)
     # the two readable grasps, each under every kind (the quick run's first 3 rows)
     assert sorted({r["grasp"] for r in rows}) == ["dexgraspbench/0", "dexgraspbench/1"]
     assert [r["squeeze"] for r in rows] == list(kinds) * 2
@@ -126,6 +127,10 @@ def test_squeeze_benchmark_quick_on_the_miniature_folder(bench, tmp_path):  # no
     assert all(by["dexgraspbench/1", k]["success"] == "0" for k in ("dataset", "none"))
     text = (tmp_path / "squeeze.md").read_text()
     assert "| pgr - dataset |" in text and "Model against the simulator" in text
+    assert "| pgr_x0.5 - dataset |" in text
+    with pytest.raises(SystemExit):
+        bench_squeeze.main(["--dexgraspbench", str(bench), "--out", str(tmp_path),
+                            "--scales", "0,x"])
     assert (tmp_path / "squeeze.png").stat().st_size > 0
 
 
