@@ -21,7 +21,10 @@ squeeze stage interpolates to the kind's controls; DexGraspNet's six trials unde
 kind's controls). Writes ``DIR/squeeze.csv`` (one row per grasp and kind), ``DIR/squeeze.md``
 (success per kind and per object, the paired differences with 95 % bootstrap intervals, and
 the model against the simulator: the settled contact forces beside the commanded lambda*)
-and ``DIR/squeeze.png``. ``--quick`` runs 3 grasps of each dataset. docs/squeeze.md.
+and ``DIR/squeeze.png`` (success by kind; the distribution of PGR's force error). ``--quick``
+runs 3 grasps of each dataset; ``--scales F,...`` adds PGR's command scaled by F (kinds
+``pgr_xF``, a diagnostic); ``--replot`` writes the report and figure again from the table.
+docs/squeeze.md.
 """
 
 from __future__ import annotations
@@ -335,7 +338,23 @@ def figure(rows, datasets, path) -> None:
     import matplotlib.pyplot as plt
 
     names = [n for n in datasets if any(r["dataset"] == n for r in rows)]
-    fig, axes = plt.subplots(1, len(names), figsize=(5.0 * len(names), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(5.0 * (len(names) + 1), 3.4),
+                             squeeze=False)
+    # the model against the simulator: the distribution of PGR's force error per hand
+    ax = axes[0, -1]
+    for k, name in enumerate(names):
+        for held, style in ((None, "-"), (1, "--")):
+            e = np.sort([r["force_error"] for r in rows if r["dataset"] == name
+                         and r["squeeze"] == "pgr" and np.isfinite(r.get("force_error", np.nan))
+                         and (held is None or r.get("success") == held)])
+            if e.size:
+                ax.plot(e, np.arange(1, e.size + 1) / e.size, style, color=f"C{k}",
+                        label=f"{name}" + (" (held)" if held else " (all)"))
+    ax.set_xlim(0, 3)
+    ax.set_xlabel("|F_sim - lambda*| / |lambda*| after the squeeze settles")
+    ax.set_ylabel("fraction of grasps")
+    ax.set_title("PGR's squeeze: model against MuJoCo")
+    ax.legend(fontsize=7)
     for ax, name in zip(axes[0], names):
         rate, err = [], []
         for kind in KINDS:
@@ -357,14 +376,41 @@ def figure(rows, datasets, path) -> None:
     os.replace(tmp, path)
 
 
+def replot(out: pathlib.Path, n_boot: int) -> int:
+    """squeeze.md (its tables, without the run's header) and squeeze.png from squeeze.csv."""
+    rows = _prediction.read_rows(out / "squeeze.csv")
+    for r in rows:
+        r["success"] = int(r["success"]) if r["success"] in ("0", "1") else None
+        for k in ("n_clipped", "n_force_limited"):
+            r[k] = int(r[k]) if r[k] else 0
+        r["force_error"] = float(r["force_error"]) if r["force_error"] else np.nan
+    names = list(dict.fromkeys(r["dataset"] for r in rows))
+    kinds = tuple(dict.fromkeys(r["squeeze"] for r in rows))
+    old = (out / "squeeze.md").read_text().split("\n## ")[0] if (out / "squeeze.md").exists() \
+        else ""
+    header = old.splitlines()[2:] if old else ["(replotted from squeeze.csv)"]
+    while header and not header[-1].strip():
+        header.pop()
+    text = report(rows, names, n_boot, header, kinds)
+    tmp = out / ".squeeze.md.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, out / "squeeze.md")
+    figure(rows, names, out / "squeeze.png")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     bd.add_dataset_arguments(ap)
     ap.add_argument("--quick", action="store_true", help=f"{QUICK} grasps of each dataset")
+    ap.add_argument("--replot", action="store_true",
+                    help="write DIR/squeeze.md and squeeze.png again from DIR/squeeze.csv")
     ap.add_argument("--scales", default="",
                     help="a diagnostic: also replay PGR's command scaled by these factors "
                          "(comma-separated; kinds pgr_xF)")
     args = ap.parse_args(argv)
+    if args.replot:
+        return replot(args.out, args.boot)
     if args.dexgraspbench is None:
         ap.error("--dexgraspbench PATH is required (the goal is measured on its grasps)")
     if not args.out.is_dir():

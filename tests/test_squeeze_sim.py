@@ -132,6 +132,11 @@ def test_squeeze_benchmark_quick_on_the_miniature_folder(bench, tmp_path):  # no
         bench_squeeze.main(["--dexgraspbench", str(bench), "--out", str(tmp_path),
                             "--scales", "0,x"])
     assert (tmp_path / "squeeze.png").stat().st_size > 0
+    # the report and the figure again from the table alone: the same report
+    (tmp_path / "squeeze.png").unlink()
+    assert bench_squeeze.main(["--out", str(tmp_path), "--replot", "--boot", "200"]) == 0
+    assert (tmp_path / "squeeze.md").read_text() == text
+    assert (tmp_path / "squeeze.png").stat().st_size > 0
 
 
 @pytest.mark.slow
