@@ -209,10 +209,12 @@ class InternalForces(NamedTuple):
     feasible: jax.Array  # bool scalar: K^(1/2) G_C^T has rank 6
 
 
-def internal_force_maps(partial: PartialMaps, X, J_blocks, B, rank_rtol) -> InternalForces:
-    """The :class:`InternalForces` of a configuration from :func:`internal_force_system`'s
-    ``partial`` and the solution X of its system (``X S`` (nq, nz) in joint space, ``N``
-    (3 nc, nz) in contact space)."""
+def internal_force_map(partial: PartialMaps, X, J_blocks, B):
+    """``(M, XS)`` of a configuration from :func:`internal_force_system`'s ``partial`` and
+    the solution X of its system (``X S`` (nq, nz) in joint space, ``N`` (3 nc, nz) in
+    contact space): ``M = K^(1/2) N`` (3 nc, nz), the map ``(I - G_K^R G_C) K J_C X S`` from
+    a synergy change to the configuration's force components (its range is the controllable
+    internal forces), and ``X S``."""
     sk, n_comp, Q, P, W, f0, feasible, contact = partial
     nc = B.shape[0]
     nz = X.shape[1]
@@ -231,7 +233,15 @@ def internal_force_maps(partial: PartialMaps, X, J_blocks, B, rank_rtol) -> Inte
     else:
         N = W @ XS
     N = N - Q @ (Q.T @ N)
-    M = sk[:, None] * N  # spans range(P), (3nc, nz)
+    return sk[:, None] * N, XS
+
+
+def internal_force_maps(partial: PartialMaps, X, J_blocks, B, rank_rtol) -> InternalForces:
+    """The :class:`InternalForces` of a configuration from :func:`internal_force_system`'s
+    ``partial`` and the solution X of its system (see :func:`internal_force_map`)."""
+    nz = X.shape[1]
+    M, XS = internal_force_map(partial, X, J_blocks, B)  # spans range(P), (3nc, nz)
+    sk, n_comp, feasible = partial.sk, partial.n_comp, partial.feasible
 
     bound = jnp.max(sk) ** 2 * jnp.linalg.norm(J_blocks) * jnp.linalg.norm(XS)
     dim_internal = jnp.maximum(n_comp - 6, 0)
@@ -239,4 +249,4 @@ def internal_force_maps(partial: PartialMaps, X, J_blocks, B, rank_rtol) -> Inte
         M, lambda r1: jnp.maximum(rank_rtol * r1, NOISE_FACTOR * _EPS * bound))
     ycols = kept & (jnp.arange(nz) < dim_internal) & feasible
     E = jnp.where(ycols[None, :], Um, 0.0)
-    return InternalForces(f0, E, ycols, feasible)
+    return InternalForces(partial.f0, E, ycols, feasible)

@@ -9,8 +9,8 @@ force of the external wrench and E a basis of range(P_m); so ``P_m dz = lam* - l
 solution, and its least-norm one is the command that realises the optimum. docs/squeeze.md
 gives the equations, their sources and the units.
 
-P_m is built by the engine's own functions (``_configuration.configuration_system`` and the
-steps of ``_forces.internal_force_maps``) for the result's states and convention, in JAX and
+P_m is built by the engine's own functions (``_configuration.configuration_system`` and
+``_forces.internal_force_map``, which ``internal_force_maps`` builds E from) for the result's states and convention, in JAX and
 without LAPACK; the least-norm solve is a batched NumPy SVD on the host.
 """
 
@@ -25,6 +25,7 @@ import numpy as np
 
 from jaxgrasp._checks import check_mask, checked_params
 from jaxgrasp._configuration import configuration_system
+from jaxgrasp._forces import internal_force_map
 from jaxgrasp._grasp import Grasp
 from jaxgrasp._linalg import spd_solve_many
 from jaxgrasp._params import QualityParams
@@ -82,13 +83,9 @@ def _force_map_one(grasp: Grasp, states, convention, rank_rtol: float):
     XS = spd_solve_many(system.A, system.rhs)  # (Kq + W^T W)^-1 Kq S
     maps = system.maps
     nc, nz = states.shape[0], XS.shape[1]
-    # P_m in the configuration's components: K^(1/2) (I - Q Q^T) K^(1/2) J_C X S, the map
-    # whose range the engine's E spans, projected once more as the engine does (the
-    # difference leaves a residue of eps |J_C X S| in range(Q))
-    N = maps.W @ XS
-    N = N - maps.Q @ (maps.Q.T @ N)
-    M = (maps.sk[:, None] * N).reshape(nc, 3, nz)
-    Pm = jnp.einsum("ikl,ilz->ikz", system.B, M).reshape(3 * nc, nz)
+    # P_m in the configuration's components, the map whose range the engine's E spans
+    M, _ = internal_force_map(maps, XS, pre.J_blocks, system.B)
+    Pm = jnp.einsum("ikl,ilz->ikz", system.B, M.reshape(nc, 3, nz)).reshape(3 * nc, nz)
     lam0 = jnp.einsum("ikl,il->ik", system.B, maps.f0.reshape(nc, 3)).reshape(3 * nc)
     ok = maps.feasible & ~pre.standin
     return jnp.where(ok, Pm, 0.0), jnp.where(ok, lam0, 0.0)
