@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 
 from jaxgrasp._result import Status
+from jaxgrasp.mujoco._datasets import DatasetScene
 from jaxgrasp.mujoco._presets import SimHand, dense_moment, is_position
 
 
@@ -42,13 +43,14 @@ class Controls:
 
 
 def _hand_state(hand, qpos):
-    """``(model, data, hand, actuator ids)`` of ``hand`` (a DatasetScene or a SimHand) at
-    posture ``qpos``, on a scratch MjData (the scene's own data is left as it is)."""
+    """``(model, data, hand, actuator ids, M)`` of ``hand`` (a DatasetScene or a SimHand)
+    at posture ``qpos``, on a scratch MjData (the scene's own data is left as it is); M
+    (nu, nq): the hand actuators' moment arms on its dofs."""
     if isinstance(hand, SimHand):
         model, sim = hand.model, hand
         adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in hand.joint_names], int)
         data = mujoco.MjData(model)
-    elif hasattr(hand, "qpos_adr") and hasattr(hand, "hand"):
+    elif isinstance(hand, DatasetScene):
         model, sim, adr = hand.model, hand.hand, np.asarray(hand.qpos_adr, int)
         data = mujoco.MjData(model)
         data.qpos[:] = hand.data.qpos
@@ -62,7 +64,8 @@ def _hand_state(hand, qpos):
     data.qpos[adr] = q
     mujoco.mj_fwdPosition(model, data)
     acts = np.array([model.actuator(a).id for a in sim.actuator_names], int)
-    return model, data, sim, acts
+    M = dense_moment(model, data)[acts][:, np.asarray(sim.dof_adr, int)]
+    return model, data, sim, acts, M
 
 
 def squeeze_controls(hand, qpos, sq) -> Controls:
@@ -89,11 +92,9 @@ def squeeze_controls(hand, qpos, sq) -> Controls:
     status = int(np.asarray(sq.status))
     if status not in (Status.CONVERGED, Status.INEXACT):
         raise ValueError(f"sq: its status is {Status(status).name}: no command to realise")
-    model, data, sim, acts = _hand_state(hand, qpos)
-    dof = np.asarray(sim.dof_adr, int)
-    if dq.shape != dof.shape:
-        raise ValueError(f"sq: expected {dof.size} joints (the hand's), got {dq.size}")
-    M = dense_moment(model, data)[acts][:, dof]  # (nu, nq) moment arms
+    model, data, sim, acts, M = _hand_state(hand, qpos)
+    if dq.shape != (M.shape[1],):
+        raise ValueError(f"sq: expected {M.shape[1]} joints (the hand's), got {dq.size}")
     position = np.array([is_position(model, int(a)) for a in acts], bool)
     force = np.linalg.lstsq(M.T, tau, rcond=1e-10)[0]
     gain = model.actuator_gainprm[acts, 0]
@@ -117,9 +118,7 @@ def contact_fmax(hand, qpos, grasp) -> np.ndarray:
     taken from ``hand`` at ``qpos``, or its arrays (a dict with ``J`` and ``normals``,
     :func:`grasp_arrays`'s). Actuators without a
     force range do not limit; a contact no limited actuator holds gets ``inf``."""
-    model, data, sim, acts = _hand_state(hand, qpos)
-    dof = np.asarray(sim.dof_adr, int)
-    M = dense_moment(model, data)[acts][:, dof]
+    model, data, sim, acts, M = _hand_state(hand, qpos)
     get = grasp.get if isinstance(grasp, dict) else lambda k: getattr(grasp, k)
     n = np.asarray(get("normals"), float)
     J = np.asarray(get("J"), float).reshape(len(n), 3, -1)
