@@ -388,7 +388,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     key = dict(specs=[(n, str(pathlib.Path(p).resolve()), lim) for n, p, lim in specs],
                margin=MARGIN, q1=(Q1_MARGIN, Q1_FRICTION_FACTOR), mu=MU,
-               exact_max_nc=args.exact_max_nc, version=jg.__version__)
+               version=jg.__version__)
     replays = _load(args.out / "replays.pkl", key) if args.resume else None
     resumed = replays is not None
     if replays is None:
